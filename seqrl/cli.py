@@ -1,0 +1,156 @@
+"""`seqrl train|eval|collect|data info|push`: thin commands over the package.
+
+Every user mistake ends as one line `seqrl: error: ...` on stderr and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Optional, Sequence
+
+from seqrl.config import (CollectConfig, EvalConfig, OneLineParser, TrainConfig, add_dataclass_args,
+                          config_from_args, parse_json_object, to_jsonable)
+from seqrl.errors import SeqrlError
+
+
+def cmd_train(argv: Sequence[str], prog: str) -> int:
+    from seqrl.heads import HEADS, get_head
+
+    pre = OneLineParser(prog=prog, add_help=False)
+    pre.add_argument("--algo", default=TrainConfig.algo)
+    known, _ = pre.parse_known_args(argv)
+    head = get_head(known.algo)
+    parser = OneLineParser(prog=prog, description=f"Train a seqrl head offline ({', '.join(HEADS)}).")
+    add_dataclass_args(parser, TrainConfig)
+    group = parser.add_argument_group(f"{known.algo} model options")
+    add_dataclass_args(group, head.config_cls)  # type: ignore[arg-type]
+    ns = parser.parse_args(argv)
+    cfg = config_from_args(TrainConfig, ns)
+    model_cfg = config_from_args(head.config_cls, ns)
+    from seqrl.training import fit
+
+    out = fit(cfg, model_cfg)
+    print(f"model saved to {out} (config.json + model.safetensors)")
+    return 0
+
+
+def cmd_eval(argv: Sequence[str], prog: str) -> int:
+    parser = OneLineParser(prog=prog, description="Roll a saved model out in its env at one or more target returns.")
+    add_dataclass_args(parser, EvalConfig, positional=("model",))
+    cfg = config_from_args(EvalConfig, parser.parse_args(argv))
+    if cfg.episodes <= 0 or cfg.num_envs <= 0:
+        raise SeqrlError("--episodes and --num-envs must be > 0")
+    env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    from seqrl.evaluation.evaluate import evaluate, format_table
+    from seqrl.hub import EVAL_RESULTS_NAME, from_pretrained, resolve_model_dir
+
+    model = from_pretrained(cfg.model)
+    env_id = cfg.env or model.spec.env_id
+    if not env_id:
+        raise SeqrlError("the model does not record its env; pass --env")
+    if cfg.env is None and not env_kwargs:
+        env_kwargs = model.spec.env_kwargs
+    targets = cfg.target or [model.spec.return_max]
+    results = evaluate(model, env_id, targets, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed,
+                       env_kwargs=env_kwargs, max_episode_steps=cfg.max_episode_steps, video_dir=cfg.video)
+    print(format_table(results))
+    text = json.dumps(results, indent=2)
+    if cfg.json:
+        Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
+        _write_atomic(Path(cfg.json), text)
+    model_dir = resolve_model_dir(cfg.model)
+    if os.access(model_dir, os.W_OK) and Path(cfg.model).is_dir():
+        _write_atomic(model_dir / EVAL_RESULTS_NAME, text)  # the Hub card's model-index reads this
+    return 0
+
+
+def cmd_collect(argv: Sequence[str], prog: str) -> int:
+    parser = OneLineParser(prog=prog, description="Make a dataset by rolling out a behaviour policy.")
+    add_dataclass_args(parser, CollectConfig)
+    cfg = config_from_args(CollectConfig, parser.parse_args(argv))
+    if not cfg.env:
+        raise SeqrlError("--env is required")
+    from seqrl.data.collect import collect
+
+    path, data = collect(cfg.env, cfg.policy, cfg.episodes, cfg.out or None, cfg.seed, cfg.num_envs,
+                         parse_json_object(cfg.env_kwargs, "--env-kwargs"), cfg.target, cfg.max_episode_steps)
+    print(f"wrote {path}")
+    _print_summary(data.summary())
+    return 0
+
+
+def cmd_data(argv: Sequence[str], prog: str) -> int:
+    parser = OneLineParser(prog=prog, description="Dataset tools.")
+    sub = parser.add_subparsers(dest="action", required=True, parser_class=OneLineParser)
+    info = sub.add_parser("info", help="Episodes, transitions, return statistics of a dataset.")
+    info.add_argument("src", help="Any dataset source seqrl train accepts.")
+    info.add_argument("--env", default=None, help="Env id where the data does not record it.")
+    info.add_argument("--json", action="store_true", help="Print JSON instead of a table.")
+    ns = parser.parse_args(argv)
+    from seqrl.data.importers import load_source
+
+    summary = load_source(ns.src, ns.env).summary()
+    if ns.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        _print_summary(summary)
+    return 0
+
+
+def cmd_push(argv: Sequence[str], prog: str) -> int:
+    parser = OneLineParser(prog=prog, description="Upload a saved model with a generated model card to the Hub.")
+    parser.add_argument("model", help="A saved model directory.")
+    parser.add_argument("--repo-id", required=True, help="user/name on the Hugging Face Hub.")
+    parser.add_argument("--private", action="store_true", help="Create the repo as private.")
+    ns = parser.parse_args(argv)
+    from seqrl.hub import push_to_hub
+
+    files = push_to_hub(ns.model, ns.repo_id, ns.private)
+    print(f"pushed {', '.join(files)} to https://huggingface.co/{ns.repo_id}")
+    return 0
+
+
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "collect": cmd_collect, "data": cmd_data, "push": cmd_push}
+
+
+def _print_summary(s: dict) -> None:
+    for k, v in s.items():
+        print(f"{k:>20}  {v if not isinstance(v, float) else f'{v:.2f}'}")
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def main(argv: Optional[Sequence[str]] = None, prog: str = "seqrl") -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        usage = f"usage: {prog} {{{','.join(COMMANDS)}}} ... (see {prog} COMMAND --help)"
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"{prog}: error: unknown command {argv[0]!r}; {usage}", file=sys.stderr)
+            return 2
+        print(usage)
+        return 0 if argv else 2
+    try:
+        return COMMANDS[argv[0]](argv[1:], f"{prog} {argv[0]}")
+    except SeqrlError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
+
+
+def entry() -> None:
+    """Console script `seqrl`."""
+    sys.exit(main())

@@ -1,0 +1,231 @@
+"""Typed configs shared by the CLI, train.py and eval.py, and the dataclass -> argparse bridge.
+
+Each field's docstring (the string literal right under it) is its help text. Configs are never
+mutated at run time: values derived from data (dimensions, normalization statistics) live in
+`seqrl.data.spec.DataSpec` and the model's saved config instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import sys
+import textwrap
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Optional
+
+from seqrl.errors import SeqrlError
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Options of one training run (`seqrl train`)."""
+
+    dataset: str = ""
+    """Training data: a seqrl dataset directory, a D4RL .hdf5 file, a Parquet file in the Hub DT schema, a local Minari dataset id, or a Hub dataset id (REPO[:CONFIG])."""
+    out: str = "models/run"
+    """Output directory: resolved config, model (config.json + model.safetensors), checkpoints, logs."""
+    algo: str = "dt"
+    """Which head to train (see `seqrl.heads`)."""
+    steps: int = 10_000
+    """Number of optimizer steps."""
+    seed: int = 0
+    """Seed of model initialisation, dropout and window sampling."""
+    resume: bool = False
+    """Continue from the newest complete checkpoint in OUT/checkpoints (starts fresh if there is none)."""
+    batch_size: int = 64
+    """Windows per optimizer step on each process (before gradient accumulation)."""
+    grad_accum: int = 1
+    """Micro-batches accumulated per optimizer step."""
+    lr: float = 1e-4
+    """Peak learning rate of AdamW."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay, applied to matrices and embeddings only (not to biases or LayerNorm)."""
+    betas: tuple[float, float] = (0.9, 0.999)
+    """AdamW betas."""
+    warmup_steps: int = 10_000
+    """Linear learning-rate warmup from 0 to --lr over this many steps."""
+    schedule: str = "constant"
+    """Learning rate after warmup: constant (DT paper) or cosine (decays to 10%% of --lr at --steps)."""
+    grad_clip: float = 0.25
+    """Clip the global gradient norm to this value (0 disables)."""
+    mixed_precision: str = "no"
+    """Accelerate mixed precision: no, bf16 or fp16."""
+    checkpoint_every: int = 1000
+    """Write a resumable checkpoint every N steps (and at the end)."""
+    keep_checkpoints: int = 2
+    """How many of the newest checkpoints to keep."""
+    eval_every: int = 0
+    """Evaluate in the env every N steps during training (0: never)."""
+    eval_episodes: int = 5
+    """Episodes per periodic evaluation."""
+    eval_target: Optional[float] = None
+    """Target return of periodic evaluations (default: the best return in the data)."""
+    log_every: int = 100
+    """Log loss, learning rate and steps/s every N steps."""
+    log_with: str = "none"
+    """Experiment tracker: none, wandb (offline unless WANDB_MODE is set) or tensorboard."""
+    env: Optional[str] = None
+    """Gymnasium env id of the data, if the dataset does not record it."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Options of `seqrl eval`."""
+
+    model: str = ""
+    """A saved model directory or a Hub repo id."""
+    env: Optional[str] = None
+    """Gymnasium env id (default: the env the model was trained for)."""
+    env_kwargs: str = "{}"
+    """JSON object of keyword arguments for gymnasium.make."""
+    target: list[float] = field(default_factory=list)
+    """Target return (raw reward units); repeat for a small return-conditioning sweep. Default: the best return in the training data."""
+    episodes: int = 10
+    """Episodes per target."""
+    num_envs: int = 10
+    """Environments stepped together, with one batched forward pass per step."""
+    seed: int = 0
+    """Episode i is reset with seed + i, so results do not depend on --num-envs."""
+    max_episode_steps: Optional[int] = None
+    """Override the env's time limit."""
+    json: Optional[str] = None
+    """Write the results (one object per target) to this JSON file."""
+    video: Optional[str] = None
+    """Record the first episode of each target as MP4 into this directory (needs a renderer)."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Options of `seqrl collect`."""
+
+    env: str = ""
+    """Gymnasium env id to collect in."""
+    policy: str = "random"
+    """Behaviour policy: random, expert, expert:NOISE_STD (Gaussian action noise, clipped) or model:DIR."""
+    episodes: int = 100
+    """Number of episodes."""
+    out: str = ""
+    """Output dataset directory (default: data/ENV-POLICY)."""
+    env_kwargs: str = "{}"
+    """JSON object of keyword arguments for gymnasium.make."""
+    seed: int = 0
+    """Episode i is reset with seed + i; the policy's noise is seeded from it too."""
+    num_envs: int = 8
+    """Environments stepped together."""
+    target: Optional[float] = None
+    """Target return for a model:DIR policy (default: the best return in its training data)."""
+    max_episode_steps: Optional[int] = None
+    """Override the env's time limit."""
+
+
+# ---------------------------------------------------------------- dataclass -> argparse
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a dataclass, read from its source."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for prev, node in zip(body, body[1:]):
+        if (
+            isinstance(prev, ast.AnnAssign)
+            and isinstance(prev.target, ast.Name)
+            and isinstance(node, ast.Expr)
+            and isinstance(node.value, ast.Constant)
+            and isinstance(node.value.value, str)
+        ):
+            docs[prev.target.id] = " ".join(node.value.value.split())
+    return docs
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a bad option as one line (`seqrl train: error: ...`) and exits 2."""
+
+    def error(self, message: str) -> typing.NoReturn:  # noqa: D102
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: tuple[str, ...] = ()) -> None:
+    """Add one --option per field of `cls` (fields named in `positional` become positionals)."""
+    docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        tp = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        kwargs: dict[str, Any] = {"help": docs.get(f.name, ""), "dest": f.name}
+        origin = typing.get_origin(tp)
+        args = typing.get_args(tp)
+        if origin is typing.Union and type(None) in args:  # Optional[X]
+            tp = next(a for a in args if a is not type(None))
+            origin, args = typing.get_origin(tp), typing.get_args(tp)
+        if tp is bool:
+            kwargs["action"] = argparse.BooleanOptionalAction
+        elif origin is list:
+            kwargs.update(type=args[0], action="append")
+        elif origin is tuple:
+            kwargs.update(type=args[0], nargs=len(args), metavar=tuple(f.name.upper() for _ in args))
+        else:
+            kwargs["type"] = tp
+        name = f.name.replace("_", "-")
+        if f.name in positional:
+            kwargs.pop("dest")
+            parser.add_argument(f.name, **kwargs)
+        else:
+            parser.add_argument(f"--{name}", default=None, **kwargs)
+        parser.set_defaults(**{f"_default_{f.name}": default})
+
+
+def config_from_args(cls: type, ns: argparse.Namespace) -> Any:
+    """Build `cls` from parsed args; options left out keep the dataclass default."""
+    values = {}
+    for f in dataclasses.fields(cls):
+        v = getattr(ns, f.name, None)
+        if v is None:
+            v = getattr(ns, f"_default_{f.name}")
+        if isinstance(v, list) and typing.get_origin(typing.get_type_hints(cls)[f.name]) is tuple:
+            v = tuple(v)
+        values[f.name] = v
+    return cls(**values)
+
+
+def parse_json_object(text: str, what: str) -> dict[str, Any]:
+    """Parse a JSON object given on the command line, with a one-line error naming `what`."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SeqrlError(f"{what} is not valid JSON: {e}") from None
+    if not isinstance(value, dict):
+        raise SeqrlError(f"{what} must be a JSON object, got {type(value).__name__}")
+    return value
+
+
+def to_jsonable(cfg: Any) -> dict[str, Any]:
+    """A dataclass config as a JSON-ready dict."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def check_choice(value: str, choices: tuple[str, ...], option: str) -> None:
+    """One-line error for a value outside its allowed set."""
+    if value not in choices:
+        raise SeqrlError(f"{option} must be one of {', '.join(choices)}; got {value!r}")
+
+
+def check_positive(value: float, option: str, allow_zero: bool = False) -> None:
+    """One-line error for a count or rate that must be > 0 (or >= 0)."""
+    if value < 0 or (value == 0 and not allow_zero):
+        raise SeqrlError(f"{option} must be {'>= 0' if allow_zero else '> 0'}; got {value}")
+
+
+def prog_name(sub: str) -> str:
+    """`seqrl train` style program name for parsers."""
+    base = "seqrl" if sys.argv and sys.argv[0].endswith("seqrl") else sys.argv[0].rsplit("/", 1)[-1]
+    return f"{base} {sub}".strip()

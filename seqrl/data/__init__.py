@@ -1,0 +1,1 @@
+"""The one data pipeline: episodes -> targets -> windows -> batches."""

@@ -1,0 +1,125 @@
+"""Behaviour policies for `seqrl collect`: random, scripted experts, noisy experts, saved seqrl models.
+
+All implement the evaluation Policy interface, so collection is a recorded rollout.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from seqrl.data.episodes import Episodes
+from seqrl.data.importers import complete_metadata
+from seqrl.envs import env_max_steps, make_env, space_to_json
+from seqrl.errors import SeqrlError
+from seqrl.evaluation.rollout import rollout
+
+
+def reacher_expert(obs: np.ndarray) -> np.ndarray:
+    """Reacher-v5: two-link inverse kinematics to the target, then a PD controller on the joint angles.
+
+    obs [M, 10]: cos q (2), sin q (2), target xy (2), joint velocities (2), fingertip - target xy (2).
+    Links: 0.1 (shoulder to elbow) and 0.11 (elbow to fingertip).
+    """
+    l1, l2 = 0.1, 0.11
+    q = np.arctan2(obs[:, 2:4], obs[:, 0:2])  # [M, 2]
+    x, y = obs[:, 4], obs[:, 5]
+    c2 = np.clip((x**2 + y**2 - l1**2 - l2**2) / (2 * l1 * l2), -1.0, 1.0)
+    best = None
+    for sign in (1.0, -1.0):  # both elbow solutions; keep the one nearer the current elbow angle
+        q2 = sign * np.arccos(c2)
+        q1 = np.arctan2(y, x) - np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
+        cand = np.stack([q1, q2], axis=1)
+        err = np.angle(np.exp(1j * (cand - q)))  # wrapped to [-pi, pi]
+        cost = np.abs(err[:, 1])
+        best = (err, cost) if best is None else (np.where((cost < best[1])[:, None], err, best[0]),
+                                                 np.minimum(cost, best[1]))
+    torque = 1.5 * best[0] - 0.1 * obs[:, 6:8]
+    return np.clip(torque, -1.0, 1.0).astype(np.float32)
+
+
+EXPERTS: dict[str, Callable[[np.ndarray], np.ndarray]] = {"Reacher-v5": reacher_expert, "Reacher-v4": reacher_expert}
+
+
+class RandomPolicy:
+    """Uniform samples from the action space, seeded."""
+
+    def __init__(self, action_space: Any, seed: int):
+        self.space = action_space
+        self.space.seed(seed)
+
+    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        return np.stack([self.space.sample() for _ in slots])
+
+
+class ScriptedPolicy:
+    """A scripted controller, optionally with Gaussian action noise of std `noise` clipped to the bounds."""
+
+    def __init__(self, controller: Callable[[np.ndarray], np.ndarray], action_space: Any, noise: float, seed: int):
+        self.controller, self.noise = controller, noise
+        self.low, self.high = action_space.low, action_space.high
+        self.rng = np.random.default_rng(seed)
+
+    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        a = self.controller(obs)
+        if self.noise > 0:
+            a = a + self.rng.normal(0.0, self.noise, size=a.shape)
+        return np.clip(a, self.low, self.high).astype(np.float32)
+
+
+def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int, num_envs: int,
+                          target: Optional[float]) -> tuple[Any, float]:
+    """Parse --policy into (policy, target to command)."""
+    kind, _, arg = spec.partition(":")
+    if kind == "random" and not arg:
+        return RandomPolicy(env.action_space, seed), 0.0
+    if kind == "expert":
+        if env_id not in EXPERTS:
+            raise SeqrlError(f"no scripted expert for {env_id}; experts exist for {', '.join(EXPERTS)}")
+        try:
+            noise = float(arg) if arg else 0.0
+        except ValueError:
+            raise SeqrlError(f"--policy expert:NOISE_STD needs a number, got {arg!r}") from None
+        if noise < 0:
+            raise SeqrlError(f"--policy expert:NOISE_STD must be >= 0, got {noise}")
+        return ScriptedPolicy(EXPERTS[env_id], env.action_space, noise, seed), 0.0
+    if kind == "model" and arg:
+        from seqrl.heads import make_policy
+        from seqrl.hub import from_pretrained
+
+        model = from_pretrained(arg)
+        return make_policy(model, num_envs), target if target is not None else model.spec.return_max
+    raise SeqrlError(f"unknown --policy {spec!r}; use random, expert, expert:NOISE_STD or model:DIR")
+
+
+def collect(env_id: str, policy_spec: str, episodes: int, out: Optional[str] = None, seed: int = 0, num_envs: int = 8,
+            env_kwargs: Optional[dict[str, Any]] = None, target: Optional[float] = None,
+            max_episode_steps: Optional[int] = None) -> tuple[Path, Episodes]:
+    """Roll out a behaviour policy and save the episodes as a seqrl dataset."""
+    if episodes <= 0:
+        raise SeqrlError(f"--episodes must be > 0; got {episodes}")
+    out_path = Path(out) if out else Path("data") / f"{env_id.replace('/', '_')}-{policy_spec.replace(':', '-').replace('/', '_')}"
+    if out_path.exists():
+        raise SeqrlError(f"{out_path} already exists; choose another --out or remove it")
+    env = make_env(env_id, env_kwargs, max_episode_steps)
+    policy, cmd_target = make_behaviour_policy(policy_spec, env_id, env, seed, num_envs, target)
+    res = rollout(policy, env_id, episodes, target=cmd_target, num_envs=num_envs, seed=seed, env_kwargs=env_kwargs,
+                  max_episode_steps=max_episode_steps, record=True)
+    md = complete_metadata({"env_id": env_id, "env_kwargs": dict(env_kwargs or {}),
+                            "observation_space": space_to_json(env.observation_space),
+                            "action_space": space_to_json(env.action_space),
+                            "max_episode_steps": max_episode_steps or env_max_steps(env),
+                            "source": f"seqrl collect --policy {policy_spec} --seed {seed}",
+                            "format": "seqrl"}, None)
+    env.close()
+    data = Episodes(res.episodes or [], md)
+    data.save(out_path)
+    return out_path, data

@@ -1,0 +1,177 @@
+"""The episode schema (Minari field names), stored with Hugging Face `datasets`, and its validation.
+
+One row per episode:
+    observations  [T, obs_dim] float32
+    actions       [T, act_dim] float32, or [T] int64 for discrete actions
+    rewards       [T] float32 (raw)
+    terminations  [T] bool  (the MDP ended: no bootstrapping past it)
+    truncations   [T] bool  (a time limit cut the episode)
+plus `metadata.json`: env id and kwargs, observation/action spaces, reference returns, source.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from seqrl.errors import SeqrlError
+
+FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
+METADATA_FILE = "metadata.json"
+
+
+@dataclass
+class Episodes:
+    """A list of episodes (dicts of numpy arrays keyed by FIELDS) and the dataset's metadata."""
+
+    episodes: list[dict[str, np.ndarray]]
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def returns(self) -> np.ndarray:
+        """Undiscounted return of each episode.  [E]"""
+        return np.array([float(np.sum(e["rewards"], dtype=np.float64)) for e in self.episodes])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """Number of steps of each episode.  [E]"""
+        return np.array([len(e["rewards"]) for e in self.episodes], dtype=np.int64)
+
+    @property
+    def discrete(self) -> bool:
+        return self.metadata.get("action_space", {}).get("type") == "Discrete" or (
+            len(self.episodes) > 0 and self.episodes[0]["actions"].ndim == 1)
+
+    # ------------------------------------------------------------------ storage
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write as an Arrow dataset + metadata.json; the directory appears only once complete."""
+        import datasets
+
+        validate(self)
+        path = Path(path)
+        if path.exists():
+            raise SeqrlError(f"{path} already exists; choose another --out or remove it")
+        obs_dim = self.episodes[0]["observations"].shape[1]
+        act = self.episodes[0]["actions"]
+        features = datasets.Features({
+            "observations": datasets.Array2D(shape=(None, obs_dim), dtype="float32"),
+            "actions": (datasets.Sequence(datasets.Value("int64")) if act.ndim == 1
+                        else datasets.Array2D(shape=(None, act.shape[1]), dtype="float32")),
+            "rewards": datasets.Sequence(datasets.Value("float32")),
+            "terminations": datasets.Sequence(datasets.Value("bool")),
+            "truncations": datasets.Sequence(datasets.Value("bool")),
+        })
+        columns = {k: [e[k] for e in self.episodes] for k in FIELDS}
+        ds = datasets.Dataset.from_dict(columns, features=features)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+        try:
+            ds.save_to_disk(str(tmp / "episodes"))
+            (tmp / METADATA_FILE).write_text(json.dumps(self.metadata, indent=2))
+            os.replace(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "Episodes":
+        """Read a directory written by `save`."""
+        import datasets
+
+        path = Path(path)
+        if not (path / METADATA_FILE).is_file():
+            raise SeqrlError(f"{path} is not a seqrl dataset (no {METADATA_FILE})")
+        ds = datasets.load_from_disk(str(path / "episodes")).with_format("numpy")
+        cols = {k: ds[k] for k in FIELDS}
+        dtypes = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool}
+        episodes = []
+        for i in range(len(ds)):
+            ep = {k: np.asarray(cols[k][i], dtype=dtypes.get(k)) for k in FIELDS}
+            if ep["actions"].dtype.kind == "f":
+                ep["actions"] = ep["actions"].astype(np.float32)
+            episodes.append(ep)
+        return cls(episodes, json.loads((path / METADATA_FILE).read_text()))
+
+    def summary(self) -> dict[str, Any]:
+        """Counts and return statistics (normalized where reference returns are known)."""
+        from seqrl.data.scores import normalized_score
+
+        r = self.returns
+        lo, hi = self.metadata.get("ref_min_return"), self.metadata.get("ref_max_return")
+        out: dict[str, Any] = {
+            "env_id": self.metadata.get("env_id"),
+            "episodes": len(self),
+            "transitions": int(self.lengths.sum()),
+            "terminated_episodes": int(sum(bool(e["terminations"][-1]) for e in self.episodes)),
+            "return_min": float(r.min()), "return_mean": float(r.mean()), "return_max": float(r.max()),
+            "length_mean": float(self.lengths.mean()),
+        }
+        for k in ("min", "mean", "max"):
+            out[f"normalized_{k}"] = normalized_score(out[f"return_{k}"], lo, hi)
+        return out
+
+
+def validate(data: Episodes, observation_space: Optional[dict] = None, action_space: Optional[dict] = None) -> None:
+    """Raise SeqrlError naming the episode and field of the first problem found.
+
+    Checks: at least one episode, no empty episodes, all fields present with matching lengths,
+    finite values, one observation/action shape throughout, and agreement with the given spaces
+    (JSON descriptions from `seqrl.envs.space_to_json`; default: the dataset's metadata).
+    """
+    if len(data.episodes) == 0:
+        raise SeqrlError("dataset has no episodes")
+    observation_space = observation_space or data.metadata.get("observation_space")
+    action_space = action_space or data.metadata.get("action_space")
+    first = data.episodes[0]
+    obs_shape = np.shape(first.get("observations"))[1:]
+    act_shape = np.shape(first.get("actions"))[1:]
+    for i, ep in enumerate(data.episodes):
+        for k in FIELDS:
+            if k not in ep:
+                raise SeqrlError(f"episode {i}: field '{k}' is missing")
+        n = len(ep["rewards"])
+        if n == 0:
+            raise SeqrlError(f"episode {i}: empty episode (0 steps)")
+        for k in FIELDS:
+            if len(ep[k]) != n:
+                raise SeqrlError(f"episode {i}: field '{k}' has {len(ep[k])} steps but 'rewards' has {n}")
+        for k in ("observations", "actions", "rewards"):
+            a = np.asarray(ep[k])
+            if a.dtype.kind == "f" and not np.isfinite(a).all():
+                bad = int(np.argwhere(~np.isfinite(a))[0][0])
+                raise SeqrlError(f"episode {i}: field '{k}' has a NaN or inf value at step {bad}")
+        if np.shape(ep["observations"])[1:] != obs_shape or len(obs_shape) != 1:
+            raise SeqrlError(f"episode {i}: field 'observations' has shape {np.shape(ep['observations'])}; "
+                             f"expected [T, {obs_shape[0] if obs_shape else 'obs_dim'}] like episode 0")
+        if np.shape(ep["actions"])[1:] != act_shape:
+            raise SeqrlError(f"episode {i}: field 'actions' has shape {np.shape(ep['actions'])}; expected [T, ...] "
+                             f"of shape {act_shape} like episode 0")
+        if ep["terminations"][:-1].any() or ep["truncations"][:-1].any():
+            raise SeqrlError(f"episode {i}: 'terminations'/'truncations' is set before the last step")
+    if observation_space and observation_space.get("type") == "Box":
+        if tuple(observation_space["shape"]) != obs_shape:
+            raise SeqrlError(f"field 'observations' has shape [T, {', '.join(map(str, obs_shape))}] but the env's "
+                             f"observation space is {tuple(observation_space['shape'])}")
+    if action_space and action_space.get("type") == "Box":
+        if tuple(action_space["shape"]) != act_shape:
+            raise SeqrlError(f"field 'actions' has shape [T, {', '.join(map(str, act_shape))}] but the env's "
+                             f"action space is {tuple(action_space['shape'])}")
+    if action_space and action_space.get("type") == "Discrete":
+        for i, ep in enumerate(data.episodes):
+            a = np.asarray(ep["actions"])
+            if a.ndim != 1 or (a.dtype.kind == "f" and not np.all(a == np.round(a))) or a.min() < 0 \
+                    or a.max() >= action_space["n"]:
+                raise SeqrlError(f"episode {i}: field 'actions' must be integers in [0, {action_space['n']}) "
+                                 f"for a Discrete({action_space['n']}) action space")

@@ -1,0 +1,227 @@
+"""Importers: D4RL HDF5, Minari, the Hub DT schema (Parquet or repo id), and seqrl's own format.
+
+Each returns `Episodes` with termination and truncation kept apart. `load_source` picks the importer
+from what SRC looks like.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from seqrl.data.episodes import METADATA_FILE, Episodes, validate
+from seqrl.data.scores import reference_returns
+from seqrl.errors import SeqrlError
+
+D4RL_TASKS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5", "walker": "Walker2d-v5",
+              "ant": "Ant-v5"}
+
+
+def guess_env_id(name: str) -> Optional[str]:
+    """'hopper-medium-replay-v2' -> 'Hopper-v5' (gymnasium's MuJoCo env with the same spaces)."""
+    m = re.match(r"([a-z0-9]+)[-_]", Path(name).name.lower())
+    return D4RL_TASKS.get(m.group(1)) if m else None
+
+
+def complete_metadata(metadata: dict[str, Any], env_id: Optional[str]) -> dict[str, Any]:
+    """Fill env id, spaces and reference returns where they are missing (from gymnasium where it knows the env)."""
+    md = dict(metadata)
+    if env_id:
+        md["env_id"] = env_id
+    env_id = md.get("env_id")
+    md.setdefault("env_kwargs", {})
+    if env_id and ("observation_space" not in md or "action_space" not in md):
+        import gymnasium as gym
+
+        from seqrl.envs import space_to_json
+        try:
+            env = gym.make(env_id, **md["env_kwargs"])
+            md.setdefault("observation_space", space_to_json(env.observation_space))
+            md.setdefault("action_space", space_to_json(env.action_space))
+            if env.spec is not None and env.spec.max_episode_steps:
+                md.setdefault("max_episode_steps", env.spec.max_episode_steps)
+            env.close()
+        except (gym.error.Error, ImportError, TypeError, SeqrlError):
+            pass  # env not installed here: the data is still usable, shapes come from the data
+    lo, hi = reference_returns(env_id)
+    if md.get("ref_min_return") is None and lo is not None:
+        md["ref_min_return"], md["ref_max_return"] = lo, hi
+    return md
+
+
+def split_flat(observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminals: np.ndarray,
+               timeouts: np.ndarray) -> list[dict[str, np.ndarray]]:
+    """Cut flat D4RL-style arrays into episodes at terminals | timeouts.
+
+    A trailing run with neither flag is kept as a truncated episode (the file was cut mid-episode).
+    """
+    terminals = np.asarray(terminals, bool).ravel()
+    timeouts = np.asarray(timeouts, bool).ravel()
+    ends = np.flatnonzero(terminals | timeouts) + 1
+    if len(ends) == 0 or ends[-1] != len(rewards):
+        ends = np.append(ends, len(rewards))
+    starts = np.concatenate([[0], ends[:-1]])
+    episodes = []
+    for s, e in zip(starts, ends):
+        term = terminals[s:e].copy()
+        trunc = timeouts[s:e].copy() & ~term
+        if not term[-1] and not trunc[-1]:
+            trunc[-1] = True
+        episodes.append({
+            "observations": np.asarray(observations[s:e], np.float32),
+            "actions": np.asarray(actions[s:e]),
+            "rewards": np.asarray(rewards[s:e], np.float32).ravel(),
+            "terminations": term,
+            "truncations": trunc,
+        })
+    return episodes
+
+
+def load_d4rl_hdf5(path: str | Path, env_id: Optional[str] = None) -> Episodes:
+    """A D4RL HDF5 file: `observations, actions, rewards, terminals, timeouts` (flat, episodes back to back)."""
+    import h5py
+
+    path = Path(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as e:
+        raise SeqrlError(f"cannot read {path} as HDF5: {e}") from None
+    with f:
+        missing = [k for k in ("observations", "actions", "rewards", "terminals") if k not in f]
+        if missing:
+            raise SeqrlError(f"{path}: not a D4RL file, missing field(s) {', '.join(missing)}")
+        n = len(f["rewards"])
+        for k in ("observations", "actions", "terminals") + (("timeouts",) if "timeouts" in f else ()):
+            if len(f[k]) != n:
+                raise SeqrlError(f"{path}: field '{k}' has {len(f[k])} rows but 'rewards' has {n}")
+        timeouts = f["timeouts"][:] if "timeouts" in f else np.zeros(n, bool)
+        episodes = split_flat(f["observations"][:], f["actions"][:], f["rewards"][:], f["terminals"][:], timeouts)
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+    env_id = env_id or attrs.get("env_id") or guess_env_id(path.name)
+    md = complete_metadata({"source": str(path), "format": "d4rl-hdf5"}, env_id)
+    return Episodes(episodes, md)
+
+
+def load_hub_dt_table(table: Any, source: str, env_id: Optional[str] = None) -> Episodes:
+    """Rows in the schema of `edbeeching/decision_transformer_gym_replay`: observations, actions, rewards, dones.
+
+    `dones` marks terminations; an episode whose last step is not done was cut by the time limit.
+    """
+    cols = set(table.column_names)
+    missing = [k for k in ("observations", "actions", "rewards", "dones") if k not in cols]
+    if missing:
+        raise SeqrlError(f"{source}: not in the Hub DT schema, missing column(s) {', '.join(missing)}")
+    episodes = []
+    for i, row in enumerate(table.to_pylist() if hasattr(table, "to_pylist") else table):
+        dones = np.asarray(row["dones"], bool)
+        term = dones.copy()
+        term[:-1] = False
+        if dones[:-1].any():
+            raise SeqrlError(f"{source}: episode {i}: field 'dones' is set before the last step")
+        trunc = np.zeros_like(term)
+        trunc[-1] = not term[-1]
+        episodes.append({"observations": np.asarray(row["observations"], np.float32),
+                         "actions": np.asarray(row["actions"], np.float32),
+                         "rewards": np.asarray(row["rewards"], np.float32).ravel(),
+                         "terminations": term, "truncations": trunc})
+    md = complete_metadata({"source": source, "format": "hub-dt"}, env_id or guess_env_id(source.split(":")[-1]))
+    return Episodes(episodes, md)
+
+
+def load_parquet(path: str | Path, env_id: Optional[str] = None) -> Episodes:
+    """A local Parquet file in the Hub DT schema."""
+    import pyarrow.parquet as pq
+
+    try:
+        table = pq.read_table(str(path))
+    except Exception as e:  # pyarrow raises several types for unreadable files
+        raise SeqrlError(f"cannot read {path} as Parquet: {e}") from None
+    return load_hub_dt_table(table, str(path), env_id)
+
+
+def load_hub_dataset(spec: str, env_id: Optional[str] = None) -> Episodes:
+    """A Hub dataset id in the DT schema, `REPO[:CONFIG]`, e.g. edbeeching/decision_transformer_gym_replay:hopper-medium-v2."""
+    import datasets
+
+    repo, _, name = spec.partition(":")
+    try:
+        ds = datasets.load_dataset(repo, name or None, split="train")
+    except Exception as e:  # offline, unknown repo, unknown config: all end here
+        raise SeqrlError(f"cannot load Hub dataset {spec!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    return load_hub_dt_table(ds.data.table if hasattr(ds, "data") else ds, spec, env_id or guess_env_id(name or repo))
+
+
+def load_minari(dataset_id: str, env_id: Optional[str] = None) -> Episodes:
+    """A local Minari dataset (observations carry T+1 entries there; the final one is dropped)."""
+    import minari
+
+    try:
+        ds = minari.load_dataset(dataset_id)
+    except Exception as e:  # minari raises FileNotFoundError, ValueError, ...
+        raise SeqrlError(f"cannot load Minari dataset {dataset_id!r}: {e}") from None
+    episodes = []
+    for i, ep in enumerate(ds.iterate_episodes()):
+        obs = ep.observations
+        if isinstance(obs, dict):
+            raise SeqrlError(f"Minari dataset {dataset_id!r}: dict observations are not supported by this importer yet")
+        t = len(ep.rewards)
+        episodes.append({"observations": np.asarray(obs[:t], np.float32), "actions": np.asarray(ep.actions),
+                         "rewards": np.asarray(ep.rewards, np.float32),
+                         "terminations": np.asarray(ep.terminations, bool),
+                         "truncations": np.asarray(ep.truncations, bool)})
+    md: dict[str, Any] = {"source": dataset_id, "format": "minari"}
+    spec_env = ds.spec.env_spec
+    if spec_env is not None:
+        md["env_id"] = spec_env.id
+        md["env_kwargs"] = dict(spec_env.kwargs or {})
+        md["max_episode_steps"] = spec_env.max_episode_steps
+    from seqrl.envs import space_to_json
+    md["observation_space"] = space_to_json(ds.spec.observation_space)
+    md["action_space"] = space_to_json(ds.spec.action_space)
+    storage_md = ds.storage.metadata
+    if storage_md.get("ref_min_score") is not None:
+        md["ref_min_return"] = float(storage_md["ref_min_score"])
+        md["ref_max_return"] = float(storage_md["ref_max_score"])
+    return Episodes(episodes, complete_metadata(md, env_id))
+
+
+def load_source(src: str, env_id: Optional[str] = None) -> Episodes:
+    """Load any supported SRC and validate it (errors name the episode and field)."""
+    if not src:
+        raise SeqrlError("no dataset given (--dataset)")
+    path = Path(src)
+    if path.is_dir() and (path / METADATA_FILE).is_file():
+        data = Episodes.load(path)
+        if env_id:
+            data.metadata["env_id"] = env_id
+    elif path.suffix in (".hdf5", ".h5"):
+        if not path.is_file():
+            raise SeqrlError(f"dataset file {src} does not exist")
+        data = load_d4rl_hdf5(path, env_id)
+    elif path.suffix == ".parquet":
+        if not path.is_file():
+            raise SeqrlError(f"dataset file {src} does not exist")
+        data = load_parquet(path, env_id)
+    elif path.exists():
+        raise SeqrlError(f"{src}: not a seqrl dataset directory, .hdf5 or .parquet file")
+    else:
+        data = _load_by_id(src, env_id)
+    validate(data)
+    return data
+
+
+def _load_by_id(src: str, env_id: Optional[str]) -> Episodes:
+    try:
+        import minari
+
+        local = set(minari.list_local_datasets())
+    except Exception:  # minari missing or its data dir unreadable: not a Minari id then
+        local = set()
+    if src in local:
+        return load_minari(src, env_id)
+    if "/" in src and not src.startswith((".", "/")):
+        return load_hub_dataset(src, env_id)
+    raise SeqrlError(f"dataset {src!r} not found: not a path, a local Minari dataset or a Hub id")

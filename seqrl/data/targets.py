@@ -1,0 +1,31 @@
+"""Pure functions that turn rewards into conditioning targets.
+
+All take raw rewards; scaling is the model's business. Flat variants work on many episodes laid end
+to end (`starts`/`ends` index the flat arrays) without a Python loop over episodes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def returns_to_go(rewards: np.ndarray) -> np.ndarray:
+    """R_t = sum_{t' >= t} r_t' for one episode.  rewards: [T] -> [T] (float64)."""
+    return np.cumsum(np.asarray(rewards, dtype=np.float64)[::-1])[::-1].copy()
+
+
+def flat_returns_to_go(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """Returns-to-go of episodes laid end to end.
+
+    rewards: [N] flat rewards; ends: [E] exclusive end index of each episode (the last equals N).
+    Returns [N] float64 with each episode's sum restarted at its end.
+    """
+    r = np.asarray(rewards, dtype=np.float64)
+    suffix = np.concatenate([np.cumsum(r[::-1])[::-1], [0.0]])  # suffix[i] = sum r[i:]
+    episode_of = np.repeat(np.arange(len(ends)), np.diff(np.concatenate([[0], ends])))
+    return suffix[:-1] - suffix[ends[episode_of]]
+
+
+def decrement_target(target: np.ndarray, reward: np.ndarray) -> np.ndarray:
+    """The return still to collect after receiving `reward`: R_{t+1} = R_t - r_t.  [N] -> [N]."""
+    return np.asarray(target, dtype=np.float64) - np.asarray(reward, dtype=np.float64)

@@ -1,0 +1,105 @@
+"""Flat episode arrays and the length-weighted window sampler.
+
+Every window ends at a transition drawn uniformly from all transitions (which is length-weighted
+episode sampling with a uniform position) and reaches back K steps, left-padded at the episode start.
+That matches evaluation, where the model always sees the K most recent steps and a short history
+only at the start of an episode. Sampling is index arithmetic over flat tensors: no per-sample Python.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Optional
+
+import numpy as np
+import torch
+
+from seqrl.data.episodes import Episodes
+from seqrl.data.targets import flat_returns_to_go
+
+
+@dataclass
+class Batch:
+    """A batch of K-step windows. attention_mask is 1 where a step is real, 0 on left padding."""
+
+    observations: torch.Tensor  # [B, K, obs_dim] float32, raw (the model normalizes)
+    actions: torch.Tensor  # [B, K, act_dim] float32, or [B, K] int64 for discrete actions
+    rewards: torch.Tensor  # [B, K] float32, raw
+    returns_to_go: torch.Tensor  # [B, K] float32, raw
+    timesteps: torch.Tensor  # [B, K] int64, step index within the episode
+    terminations: torch.Tensor  # [B, K] bool
+    attention_mask: torch.Tensor  # [B, K] int64, 1 = valid
+
+    def to(self, device: torch.device | str) -> "Batch":
+        return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+
+
+class FlatEpisodes:
+    """All episodes laid end to end as tensors, with per-step episode bounds."""
+
+    def __init__(self, data: Episodes):
+        eps = data.episodes
+        lengths = np.array([len(e["rewards"]) for e in eps], dtype=np.int64)
+        self.ends = np.cumsum(lengths)  # [E] exclusive
+        self.starts = self.ends - lengths  # [E]
+        cat = lambda k: np.concatenate([e[k] for e in eps])  # noqa: E731
+        self.observations = torch.from_numpy(cat("observations").astype(np.float32))  # [N, obs_dim]
+        actions = cat("actions")
+        self.actions = torch.from_numpy(actions.astype(np.int64 if actions.ndim == 1 else np.float32))
+        rewards = cat("rewards").astype(np.float64)
+        self.rewards = torch.from_numpy(rewards.astype(np.float32))  # [N]
+        self.returns_to_go = torch.from_numpy(flat_returns_to_go(rewards, self.ends).astype(np.float32))  # [N]
+        self.terminations = torch.from_numpy(cat("terminations").astype(bool))  # [N]
+        episode_of = np.repeat(np.arange(len(eps)), lengths)
+        self.episode_start = torch.from_numpy(self.starts[episode_of])  # [N] flat index of the step's episode start
+        self.timesteps = torch.arange(len(rewards)) - self.episode_start  # [N]
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    def windows(self, last: torch.Tensor, context_len: int) -> Batch:
+        """Windows of `context_len` steps ending at flat indices `last` ([B] int64), left-padded."""
+        offsets = torch.arange(context_len - 1, -1, -1)  # [K]: K-1 ... 0
+        idx = last[:, None] - offsets[None, :]  # [B, K]
+        valid = idx >= self.episode_start[last][:, None]  # [B, K]
+        idx = torch.where(valid, idx, last[:, None])  # padded slots read a real row, then get zeroed
+        m = valid.to(torch.float32)
+        obs = self.observations[idx] * m[..., None]
+        if self.actions.ndim == 1:
+            act = self.actions[idx] * valid
+        else:
+            act = self.actions[idx] * m[..., None]
+        return Batch(
+            observations=obs,
+            actions=act,
+            rewards=self.rewards[idx] * m,
+            returns_to_go=self.returns_to_go[idx] * m,
+            timesteps=self.timesteps[idx] * valid,
+            terminations=self.terminations[idx] & valid,
+            attention_mask=valid.to(torch.int64),
+        )
+
+
+class WindowSampler:
+    """Draws batches of windows with its own torch.Generator, so a resumed run draws the same batches."""
+
+    def __init__(self, flat: FlatEpisodes, context_len: int, batch_size: int, seed: int,
+                 weights: Optional[torch.Tensor] = None):
+        self.flat = flat
+        self.context_len = context_len
+        self.batch_size = batch_size
+        self.weights = weights  # [N] optional per-step sampling weights (e.g. %BC filtering); None = uniform
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def sample(self) -> Batch:
+        if self.weights is None:
+            last = torch.randint(len(self.flat), (self.batch_size,), generator=self.generator)
+        else:
+            last = torch.multinomial(self.weights, self.batch_size, replacement=True, generator=self.generator)
+        return self.flat.windows(last, self.context_len)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.generator.set_state(state["generator"])

@@ -1,0 +1,41 @@
+"""Environment construction and JSON descriptions of gymnasium spaces."""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import gymnasium as gym
+import numpy as np
+
+from seqrl.errors import SeqrlError
+
+
+def make_env(env_id: str, env_kwargs: Optional[dict[str, Any]] = None, max_episode_steps: Optional[int] = None,
+             render_mode: Optional[str] = None) -> gym.Env:
+    """gymnasium.make with a one-line error for unknown ids or bad kwargs."""
+    kwargs = dict(env_kwargs or {})
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.Error as e:
+        raise SeqrlError(f"cannot make env {env_id!r}: {e}") from None
+    except TypeError as e:
+        raise SeqrlError(f"bad --env-kwargs for {env_id!r}: {e}") from None
+
+
+def space_to_json(space: gym.Space) -> dict[str, Any]:
+    """A Box or Discrete space as a JSON-ready dict."""
+    if isinstance(space, gym.spaces.Discrete):
+        return {"type": "Discrete", "n": int(space.n)}
+    if isinstance(space, gym.spaces.Box):
+        return {"type": "Box", "shape": list(space.shape), "low": np.asarray(space.low, np.float64).ravel().tolist(),
+                "high": np.asarray(space.high, np.float64).ravel().tolist()}
+    raise SeqrlError(f"unsupported space {space!r}: seqrl handles Box and Discrete spaces")
+
+
+def env_max_steps(env: gym.Env) -> Optional[int]:
+    """The env's time limit, if it has one."""
+    return env.spec.max_episode_steps if env.spec is not None else None

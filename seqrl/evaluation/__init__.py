@@ -1,0 +1,1 @@
+"""One evaluator over the small Policy interface."""

@@ -1,0 +1,19 @@
+"""The Policy interface every head (and every behaviour policy for `seqrl collect`) implements.
+
+Policies are batched over env slots: the rollout passes the indices of the slots it steps.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+
+class Policy(Protocol):
+    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
+        """Begin new episodes in env `slots` ([M] int) commanded to reach `targets` ([M] raw return)."""
+
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """obs [M, obs_dim] and the reward of each slot's previous step ([M]; ignored at an episode's
+        first step) -> actions [M, act_dim] (or [M] ints)."""

@@ -1,0 +1,1 @@
+"""One module per head; `seqrl.heads` maps names to them."""

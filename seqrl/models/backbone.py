@@ -1,0 +1,34 @@
+"""The transformers GPT-2 stack over already-embedded tokens (no word or absolute position embeddings in use)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from transformers import GPT2Config, GPT2Model
+from transformers.utils import logging as hf_logging
+
+
+def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, activation: str,
+                  n_positions: int) -> GPT2Model:
+    """GPT-2 blocks as the DT paper and Hugging Face use them (inner size 4x embed).
+
+    Token order is carried by the causal mask and the head's own timestep embedding: callers pass
+    position_ids of zeros, so GPT-2's learned position table reduces to one learned bias vector.
+    """
+    verbosity = hf_logging.get_verbosity()
+    hf_logging.set_verbosity_error()  # vocab_size=1 makes GPT2Config warn about its default bos/eos ids
+    try:
+        cfg = GPT2Config(vocab_size=1, n_positions=n_positions, n_embd=embed_dim, n_layer=n_layer, n_head=n_head,
+                         n_inner=4 * embed_dim, activation_function=activation, resid_pdrop=dropout,
+                         embd_pdrop=dropout, attn_pdrop=dropout, bos_token_id=None, eos_token_id=None,
+                         use_cache=False)
+        cfg._attn_implementation = "sdpa"
+        return GPT2Model(cfg)
+    finally:
+        hf_logging.set_verbosity(verbosity)
+
+
+def run_backbone(gpt: GPT2Model, tokens: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
+    """tokens: [B, L, H] embedded; attention_mask: [B, L] (1 = valid) -> hidden states [B, L, H]."""
+    position_ids = torch.zeros(tokens.shape[:2], dtype=torch.long, device=tokens.device)
+    return gpt(inputs_embeds=tokens, attention_mask=attention_mask, position_ids=position_ids).last_hidden_state

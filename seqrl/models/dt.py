@@ -1,0 +1,184 @@
+"""Decision Transformer (Chen et al., 2021): interleaved (R_t, s_t, a_t) tokens, action read from s_t's token."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from seqrl.data.spec import DataSpec
+from seqrl.data.windows import Batch
+from seqrl.models.backbone import gpt2_backbone, run_backbone
+
+
+@dataclass(frozen=True)
+class DTConfig:
+    """Decision Transformer hyperparameters (defaults: the DT paper's gym settings)."""
+
+    embed_dim: int = 128
+    """Width of every token embedding and of the transformer."""
+    n_layer: int = 3
+    """Number of GPT-2 blocks."""
+    n_head: int = 1
+    """Attention heads per block."""
+    dropout: float = 0.1
+    """Dropout on embeddings, attention and residuals."""
+    context_len: int = 20
+    """K: timesteps per window (3K tokens)."""
+    return_scale: float = 1000.0
+    """Returns-to-go are divided by this before embedding."""
+    activation: str = "relu"
+    """MLP activation inside the GPT-2 blocks."""
+
+
+@dataclass
+class HeadOutput:
+    """What every head's forward(batch) returns to the trainer."""
+
+    loss: torch.Tensor  # [] scalar
+    metrics: dict[str, torch.Tensor]  # scalars for logging
+
+
+class DecisionTransformer(nn.Module):
+    """The DT head. Takes raw observations/returns/actions; normalization lives in its buffers."""
+
+    def __init__(self, cfg: DTConfig, spec: DataSpec):
+        super().__init__()
+        self.cfg, self.spec = cfg, spec
+        h = cfg.embed_dim
+        mean, std = spec.mean_std()
+        self.register_buffer("state_mean", torch.from_numpy(mean), persistent=False)
+        self.register_buffer("state_std", torch.from_numpy(std), persistent=False)
+        if spec.discrete:
+            self.embed_action = nn.Embedding(spec.num_actions, h)
+            self.predict_action = nn.Linear(h, spec.num_actions)
+        else:
+            self.embed_action = nn.Linear(spec.act_dim, h)
+            self.predict_action = nn.Linear(h, spec.act_dim)
+            low = torch.tensor(spec.action_low, dtype=torch.float32)
+            high = torch.tensor(spec.action_high, dtype=torch.float32)
+            self.bounded = bool(torch.isfinite(low).all() and torch.isfinite(high).all())
+            self.register_buffer("action_low", low, persistent=False)
+            self.register_buffer("action_high", high, persistent=False)
+        self.embed_return = nn.Linear(1, h)
+        self.embed_state = nn.Linear(spec.obs_dim, h)
+        self.embed_timestep = nn.Embedding(spec.max_ep_len, h)
+        self.embed_ln = nn.LayerNorm(h)
+        self.gpt = gpt2_backbone(h, cfg.n_layer, cfg.n_head, cfg.dropout, cfg.activation, 3 * cfg.context_len)
+
+    # ---------------------------------------------------------------- action units
+
+    def to_unit(self, actions: torch.Tensor) -> torch.Tensor:
+        """Raw continuous actions -> [-1, 1] (identity for unbounded spaces).  [..., act_dim]"""
+        if not self.bounded:
+            return actions
+        unit = 2 * (actions - self.action_low) / (self.action_high - self.action_low) - 1
+        return unit.clamp(-1, 1)
+
+    def from_unit(self, unit: torch.Tensor) -> torch.Tensor:
+        """[-1, 1] -> raw actions in the env's bounds.  [..., act_dim]"""
+        if not self.bounded:
+            return unit
+        return self.action_low + (unit + 1) * 0.5 * (self.action_high - self.action_low)
+
+    # ---------------------------------------------------------------- model
+
+    def hidden_states(
+        self,
+        observations: torch.Tensor,  # [B, K, obs_dim] raw
+        actions: torch.Tensor,  # [B, K, act_dim] raw (or [B, K] int64)
+        returns_to_go: torch.Tensor,  # [B, K] raw
+        timesteps: torch.Tensor,  # [B, K] int64
+        attention_mask: torch.Tensor,  # [B, K] 1 = valid
+    ) -> torch.Tensor:
+        """Output at each state token, the one that predicts a_t.  -> [B, K, H]"""
+        b, k = attention_mask.shape
+        s = (observations - self.state_mean) / self.state_std
+        r = (returns_to_go / self.cfg.return_scale).unsqueeze(-1)
+        a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.to_unit(actions))
+        time = self.embed_timestep(timesteps.clamp(0, self.spec.max_ep_len - 1))
+        tokens = torch.stack([self.embed_return(r) + time, self.embed_state(s) + time, a + time], dim=2)  # [B, K, 3, H]
+        tokens = self.embed_ln(tokens.reshape(b, 3 * k, -1))
+        mask = attention_mask.repeat_interleave(3, dim=1)  # [B, 3K]
+        hidden = run_backbone(self.gpt, tokens, mask)  # [B, 3K, H]
+        return hidden.reshape(b, k, 3, -1)[:, :, 1]
+
+    def action_output(self, hidden: torch.Tensor) -> torch.Tensor:
+        """[B, K, H] -> unit actions [B, K, act_dim] (tanh) or logits [B, K, num_actions]."""
+        out = self.predict_action(hidden)
+        return out if self.spec.discrete else torch.tanh(out)
+
+    def forward(self, batch: Batch) -> HeadOutput:
+        """Masked action loss over the valid steps of the windows (MSE in unit space, or cross-entropy)."""
+        pred = self.action_output(self.hidden_states(batch.observations, batch.actions, batch.returns_to_go,
+                                                     batch.timesteps, batch.attention_mask))
+        valid = batch.attention_mask.bool()
+        if self.spec.discrete:
+            loss = F.cross_entropy(pred[valid].float(), batch.actions[valid])
+        else:
+            loss = F.mse_loss(pred[valid].float(), self.to_unit(batch.actions)[valid])
+        return HeadOutput(loss=loss, metrics={"action_loss": loss.detach()})
+
+    @torch.no_grad()
+    def act(
+        self,
+        observations: torch.Tensor,  # [B, K, obs_dim]
+        actions: torch.Tensor,  # [B, K, act_dim] (slot K-1 unused) or [B, K]
+        returns_to_go: torch.Tensor,  # [B, K]
+        timesteps: torch.Tensor,  # [B, K]
+        attention_mask: torch.Tensor,  # [B, K], the last step valid
+    ) -> torch.Tensor:
+        """Action for the last step of each window: raw continuous [B, act_dim] or ints [B] (greedy)."""
+        out = self.action_output(self.hidden_states(observations, actions, returns_to_go, timesteps,
+                                                    attention_mask)[:, -1])
+        return out.argmax(-1) if self.spec.discrete else self.from_unit(out)
+
+
+class DTPolicy:
+    """Batched DT rollout state: the last K steps of each env slot, kept as shifting tensors.
+
+    Every act() recomputes the K-step window (exactly the computation the model was trained on).
+    The target starts at the commanded return and drops by each reward received.
+    """
+
+    def __init__(self, model: DecisionTransformer, num_envs: int):
+        self.model = model.eval()
+        self.n = num_envs
+        spec, k = model.spec, model.cfg.context_len
+        self.obs = torch.zeros(num_envs, k, spec.obs_dim)
+        self.actions = torch.zeros((num_envs, k), dtype=torch.int64) if spec.discrete else torch.zeros(
+            num_envs, k, spec.act_dim)
+        self.rtg = torch.zeros(num_envs, k)
+        self.timesteps = torch.zeros(num_envs, k, dtype=torch.int64)
+        self.mask = torch.zeros(num_envs, k, dtype=torch.int64)
+        self.t = np.zeros(num_envs, dtype=np.int64)
+        self.target = torch.zeros(num_envs, dtype=torch.float64)
+
+    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
+        """Start new episodes in `slots` ([M] indices) with commanded returns `targets` ([M])."""
+        slots = torch.as_tensor(slots)
+        for buf in (self.obs, self.actions, self.rtg, self.timesteps, self.mask):
+            buf[slots] = 0
+        self.t[slots.numpy()] = 0
+        self.target[slots] = torch.as_tensor(targets, dtype=torch.float64)
+
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """obs: [M, obs_dim] current observations of `slots`; last_reward: [M] reward of the previous step."""
+        s = torch.as_tensor(slots)
+        first = torch.as_tensor(self.t[slots] == 0)
+        self.target[s] = torch.where(first, self.target[s], self.target[s] - torch.as_tensor(last_reward, dtype=torch.float64))
+        for buf in (self.obs, self.actions, self.rtg, self.timesteps, self.mask):
+            buf[s] = torch.roll(buf[s], -1, dims=1)
+        self.obs[s, -1] = torch.as_tensor(obs, dtype=torch.float32)
+        self.actions[s, -1] = 0
+        self.rtg[s, -1] = self.target[s].float()
+        self.timesteps[s, -1] = torch.as_tensor(self.t[slots])
+        self.mask[s, -1] = 1
+        action = self.model.act(self.obs[s], self.actions[s], self.rtg[s], self.timesteps[s], self.mask[s])
+        self.actions[s, -1] = action.to(self.actions.dtype)
+        self.t[slots] += 1
+        return action.numpy()
