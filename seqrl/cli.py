@@ -94,9 +94,20 @@ def cmd_data(argv: Sequence[str], prog: str) -> int:
     info.add_argument("src", help="Any dataset source seqrl train accepts.")
     info.add_argument("--env", default=None, help="Env id where the data does not record it.")
     info.add_argument("--json", action="store_true", help="Print JSON instead of a table.")
+    merge = sub.add_parser("merge", help="Concatenate datasets of one env into a new seqrl dataset.")
+    merge.add_argument("srcs", nargs="+", help="Dataset sources.")
+    merge.add_argument("--out", required=True, help="Output dataset directory.")
     ns = parser.parse_args(argv)
     from seqrl.data.importers import load_source
 
+    if ns.action == "merge":
+        from seqrl.data.episodes import merge_episodes
+
+        merged = merge_episodes([load_source(s) for s in ns.srcs])
+        merged.save(ns.out)
+        print(f"wrote {ns.out}")
+        _print_summary(merged.summary())
+        return 0
     summary = load_source(ns.src, ns.env).summary()
     if ns.json:
         print(json.dumps(summary, indent=2))

@@ -129,6 +129,9 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
     log_with = None if cfg.log_with == "none" else cfg.log_with
     if log_with == "wandb":
         os.environ.setdefault("WANDB_MODE", "offline")
+    from accelerate.state import AcceleratorState
+
+    AcceleratorState._reset_state()  # a second fit() in one process may change mixed precision; keeps the process group
     accelerator = Accelerator(mixed_precision=cfg.mixed_precision, gradient_accumulation_steps=cfg.grad_accum,
                               log_with=log_with, project_dir=str(out))
     main = accelerator.is_main_process
@@ -281,7 +284,7 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
     return final
 
 
-RESUME_MAY_DIFFER = {"steps", "resume", "eval_every", "eval_episodes", "eval_target", "log_every", "log_with",
+RESUME_MAY_DIFFER = {"out", "steps", "resume", "eval_every", "eval_episodes", "eval_target", "log_every", "log_with",
                      "checkpoint_every", "keep_checkpoints", "threads"}
 
 

@@ -36,7 +36,7 @@ def reacher_expert(obs: np.ndarray) -> np.ndarray:
         cost = np.abs(err[:, 1])
         best = (err, cost) if best is None else (np.where((cost < best[1])[:, None], err, best[0]),
                                                  np.minimum(cost, best[1]))
-    torque = 1.5 * best[0] - 0.1 * obs[:, 6:8]
+    torque = 0.5 * best[0] - 0.1 * obs[:, 6:8]  # gains tuned: return -4.6 vs random -43
     return np.clip(torque, -1.0, 1.0).astype(np.float32)
 
 

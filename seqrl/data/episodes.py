@@ -123,6 +123,20 @@ class Episodes:
         return out
 
 
+def merge_episodes(parts: list[Episodes]) -> Episodes:
+    """Concatenate datasets of the same env and spaces (metadata of the first, sources listed)."""
+    if not parts:
+        raise SeqrlError("nothing to merge")
+    first = parts[0].metadata
+    for i, p in enumerate(parts[1:], 1):
+        for key in ("env_id", "observation_space", "action_space"):
+            if p.metadata.get(key) != first.get(key):
+                raise SeqrlError(f"dataset {i} has a different {key} ({p.metadata.get(key)!r}) than dataset 0 "
+                                 f"({first.get(key)!r})")
+    md = {**first, "source": " + ".join(str(p.metadata.get("source", "?")) for p in parts)}
+    return Episodes([e for p in parts for e in p.episodes], md)
+
+
 def validate(data: Episodes, observation_space: Optional[dict] = None, action_space: Optional[dict] = None) -> None:
     """Raise SeqrlError naming the episode and field of the first problem found.
 
@@ -135,8 +149,15 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
     observation_space = observation_space or data.metadata.get("observation_space")
     action_space = action_space or data.metadata.get("action_space")
     first = data.episodes[0]
-    obs_shape = np.shape(first.get("observations"))[1:]
-    act_shape = np.shape(first.get("actions"))[1:]
+
+    def expected(key: str, space: Optional[dict]) -> tuple[tuple, str]:
+        if space and space.get("type") == "Box":
+            return tuple(space["shape"]), f"the env's {key.rstrip('s')} space is {tuple(space['shape'])}"
+        shape = np.shape(first.get(key))[1:]
+        return shape, f"episode 0 has per-step shape {shape}"
+
+    obs_shape, obs_why = expected("observations", observation_space)
+    act_shape, act_why = expected("actions", action_space)
     for i, ep in enumerate(data.episodes):
         for k in FIELDS:
             if k not in ep:
@@ -153,21 +174,13 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
                 bad = int(np.argwhere(~np.isfinite(a))[0][0])
                 raise SeqrlError(f"episode {i}: field '{k}' has a NaN or inf value at step {bad}")
         if np.shape(ep["observations"])[1:] != obs_shape or len(obs_shape) != 1:
-            raise SeqrlError(f"episode {i}: field 'observations' has shape {np.shape(ep['observations'])}; "
-                             f"expected [T, {obs_shape[0] if obs_shape else 'obs_dim'}] like episode 0")
+            raise SeqrlError(f"episode {i}: field 'observations' has shape {np.shape(ep['observations'])}, "
+                             f"expected [T, {', '.join(map(str, obs_shape))}]: {obs_why}")
         if np.shape(ep["actions"])[1:] != act_shape:
-            raise SeqrlError(f"episode {i}: field 'actions' has shape {np.shape(ep['actions'])}; expected [T, ...] "
-                             f"of shape {act_shape} like episode 0")
+            raise SeqrlError(f"episode {i}: field 'actions' has shape {np.shape(ep['actions'])}, "
+                             f"expected [T{''.join(', ' + str(d) for d in act_shape)}]: {act_why}")
         if ep["terminations"][:-1].any() or ep["truncations"][:-1].any():
             raise SeqrlError(f"episode {i}: 'terminations'/'truncations' is set before the last step")
-    if observation_space and observation_space.get("type") == "Box":
-        if tuple(observation_space["shape"]) != obs_shape:
-            raise SeqrlError(f"field 'observations' has shape [T, {', '.join(map(str, obs_shape))}] but the env's "
-                             f"observation space is {tuple(observation_space['shape'])}")
-    if action_space and action_space.get("type") == "Box":
-        if tuple(action_space["shape"]) != act_shape:
-            raise SeqrlError(f"field 'actions' has shape [T, {', '.join(map(str, act_shape))}] but the env's "
-                             f"action space is {tuple(action_space['shape'])}")
     if action_space and action_space.get("type") == "Discrete":
         for i, ep in enumerate(data.episodes):
             a = np.asarray(ep["actions"])

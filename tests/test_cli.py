@@ -1,0 +1,115 @@
+"""Subprocess smoke tests of train.py, eval.py and the seqrl command, and their one-line errors."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--embed-dim", "16", "--n-layer", "1", "--context-len", "4", "--batch-size", "8", "--warmup-steps", "2",
+        "--threads", "1"]
+
+
+def run(*args, cwd=ROOT):
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, env=env, timeout=300)
+
+
+def seqrl(*args):
+    """The `seqrl` console script's entry point, in a subprocess."""
+    return run("-c", "import sys; from seqrl.cli import main; sys.exit(main(sys.argv[1:]))", *args)
+
+
+@pytest.fixture(scope="module")
+def trained(reacher_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "dt"
+    r = run("train.py", "--dataset", str(reacher_data), "--out", str(out), "--steps", "4", "--checkpoint-every", "2",
+            "--eval-every", "4", "--eval-episodes", "2", *TINY)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_train_writes_model_config_and_checkpoints(trained):
+    cfg = json.loads((trained / "config.json").read_text())
+    assert cfg["training"]["steps"] == 4 and cfg["model"]["embed_dim"] == 16
+    assert (trained / "model.safetensors").is_file()
+    assert sorted(p.name for p in (trained / "checkpoints").iterdir()) == ["step-2", "step-4"]
+    logged = [json.loads(x) for x in (trained / "metrics.jsonl").read_text().splitlines()]
+    assert any("eval/mean_return" in x for x in logged)
+
+
+def test_eval_json_schema(trained, tmp_path):
+    out = tmp_path / "res.json"
+    r = run("eval.py", str(trained), "--target", "-5", "--target", "-30", "--episodes", "3", "--num-envs", "2",
+            "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    assert "mean return" in r.stdout
+    res = json.loads(out.read_text())
+    assert [x["target_return"] for x in res] == [-5.0, -30.0]
+    for x in res:
+        assert set(x) >= {"target_return", "returns", "mean_return", "std_return", "normalized_score", "episodes",
+                          "env_id", "seed"}
+        assert len(x["returns"]) == 3 and x["env_id"] == "Reacher-v5" and x["normalized_score"] is None
+    again = tmp_path / "again.json"
+    run("eval.py", str(trained), "--target", "-5", "--episodes", "3", "--num-envs", "3", "--json", str(again))
+    assert json.loads(again.read_text())[0]["returns"] == pytest.approx(res[0]["returns"], abs=1e-4)
+
+
+def test_resume_cli_continues(trained, tmp_path):
+    import shutil
+
+    copy = tmp_path / "dt"
+    shutil.copytree(trained, copy)
+    r = run("train.py", "--dataset", str(json.loads((trained / "config.json").read_text())["data"]["dataset"]),
+            "--out", str(copy), "--steps", "6", "--checkpoint-every", "2", "--eval-every", "4", "--eval-episodes",
+            "2", "--resume", *TINY)
+    assert r.returncode == 0, r.stderr
+    assert "resumed from" in r.stdout and (copy / "checkpoints" / "step-6").is_dir()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["train", "--dataset", "x.hdf5", "--nope", "1"], "unrecognized arguments: --nope"),
+    (["train", "--dataset", "missing.hdf5"], "dataset file missing.hdf5 does not exist"),
+    (["train", "--algo", "ppo"], "unknown --algo 'ppo'"),
+    (["train", "--dataset", "x", "--steps", "ten"], "invalid int value"),
+    (["eval", "no/such/model/dir"], "not found"),
+    (["collect", "--env", "NoSuchEnv-v0", "--episodes", "1", "--out", "/tmp/seqrl-never"], "cannot make env"),
+    (["collect", "--env", "Reacher-v5", "--env-kwargs", "{bad", "--out", "/tmp/seqrl-never"], "not valid JSON"),
+    (["frobnicate"], "unknown command"),
+])
+def test_errors_are_one_line(args, message):
+    r = seqrl(*args)
+    assert r.returncode != 0
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_bad_data_is_one_line_and_writes_nothing(tmp_path):
+    import h5py
+    import numpy as np
+
+    p = tmp_path / "hopper-nan.hdf5"
+    with h5py.File(p, "w") as f:
+        obs = np.zeros((4, 11), np.float32)
+        obs[2, 3] = np.nan
+        f["observations"], f["actions"] = obs, np.zeros((4, 3), np.float32)
+        f["rewards"], f["terminals"] = np.zeros(4, np.float32), np.array([0, 0, 0, 1], bool)
+    out = tmp_path / "out"
+    r = seqrl("train", "--dataset", str(p), "--out", str(out), "--steps", "2")
+    assert r.returncode == 1
+    assert r.stderr.strip() == "seqrl: error: episode 0: field 'observations' has a NaN or inf value at step 2"
+    assert not out.exists()
+
+
+def test_data_info_and_merge(reacher_data, tmp_path):
+    r = seqrl("data", "info", str(reacher_data), "--json")
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    assert info["episodes"] == 24 and info["transitions"] == 24 * 50
+    r = seqrl("data", "merge", str(reacher_data), str(reacher_data), "--out", str(tmp_path / "m"))
+    assert r.returncode == 0, r.stderr
+    assert json.loads(seqrl("data", "info", str(tmp_path / "m"), "--json").stdout)["episodes"] == 48

@@ -1,0 +1,137 @@
+"""Decision Transformer: shapes, masking, learning, save/load, the rollout's return-to-go decrement."""
+
+import numpy as np
+import pytest
+import torch
+
+from seqrl.data.windows import FlatEpisodes, WindowSampler
+from seqrl.hub import from_pretrained, save_pretrained
+from seqrl.models.dt import DecisionTransformer, DTPolicy
+from seqrl.training import make_spec
+from tests.conftest import TINY_DT, make_episode
+
+
+def tiny_model(data, cfg=TINY_DT, seed=0):
+    torch.manual_seed(seed)
+    return DecisionTransformer(cfg, make_spec(data, "test"))
+
+
+def test_forward_shapes_and_finite_loss(synthetic):
+    model = tiny_model(synthetic)
+    batch = WindowSampler(FlatEpisodes(synthetic), 4, 6, seed=0).sample()
+    out = model(batch)
+    assert out.loss.ndim == 0 and torch.isfinite(out.loss)
+    h = model.hidden_states(batch.observations, batch.actions, batch.returns_to_go, batch.timesteps,
+                            batch.attention_mask)
+    assert h.shape == (6, 4, TINY_DT.embed_dim)
+
+
+def test_left_padding_does_not_change_the_action(synthetic):
+    model = tiny_model(synthetic).eval()
+    flat = FlatEpisodes(synthetic)
+    b = flat.windows(torch.tensor([7]), 4)  # two padded slots
+    full = model.act(b.observations, b.actions, b.returns_to_go, b.timesteps, b.attention_mask)
+    short = model.act(b.observations[:, 1:], b.actions[:, 1:], b.returns_to_go[:, 1:], b.timesteps[:, 1:],
+                      b.attention_mask[:, 1:])
+    torch.testing.assert_close(full, short, atol=1e-5, rtol=0)
+
+
+def test_action_at_t_ignores_future_action_token(synthetic):
+    model = tiny_model(synthetic).eval()
+    b = FlatEpisodes(synthetic).windows(torch.tensor([10]), 4)
+    a1 = model.act(b.observations, b.actions, b.returns_to_go, b.timesteps, b.attention_mask)
+    actions = b.actions.clone()
+    actions[:, -1] = 0.9
+    a2 = model.act(b.observations, actions, b.returns_to_go, b.timesteps, b.attention_mask)
+    torch.testing.assert_close(a1, a2)
+
+
+def test_loss_goes_down(synthetic):
+    model = tiny_model(synthetic)
+    sampler = WindowSampler(FlatEpisodes(synthetic), 4, 32, seed=0)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    batch = sampler.sample()
+    first = float(model(batch).loss)
+    for _ in range(60):
+        loss = model(batch).loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(model(batch).loss) < 0.5 * first
+
+
+def test_discrete_actions_cross_entropy():
+    from seqrl.data.episodes import Episodes
+
+    rng = np.random.default_rng(0)
+    data = Episodes([make_episode(6, discrete=4, rng=rng) for _ in range(3)], {"action_space": {"type": "Discrete", "n": 4}})
+    model = tiny_model(data)
+    assert model.spec.discrete and model.spec.num_actions == 4
+    batch = WindowSampler(FlatEpisodes(data), 4, 8, seed=0).sample()
+    assert batch.actions.dtype == torch.int64
+    loss = model(batch).loss
+    assert loss > 0 and torch.isfinite(loss)
+    act = model.eval().act(batch.observations, batch.actions, batch.returns_to_go, batch.timesteps, batch.attention_mask)
+    assert act.shape == (8,) and act.dtype == torch.int64 and int(act.max()) < 4
+
+
+def test_save_load_gives_same_actions(synthetic, tmp_path):
+    model = tiny_model(synthetic).eval()
+    save_pretrained(model, tmp_path / "m")
+    loaded = from_pretrained(str(tmp_path / "m"))
+    assert loaded.spec == model.spec and loaded.cfg == model.cfg
+    b = WindowSampler(FlatEpisodes(synthetic), 4, 5, seed=1).sample()
+    args = (b.observations, b.actions, b.returns_to_go, b.timesteps, b.attention_mask)
+    torch.testing.assert_close(model.act(*args), loaded.act(*args), atol=0, rtol=0)
+    assert not list((tmp_path / "m").glob("*.pkl")) and not list((tmp_path / "m").glob("*.bin"))
+
+
+def test_actions_stay_in_env_bounds(synthetic):
+    import dataclasses
+
+    model = tiny_model(synthetic)
+    spec = dataclasses.replace(model.spec, action_low=[-2.0, 0.0], action_high=[2.0, 1.0])
+    model = DecisionTransformer(TINY_DT, spec).eval()
+    b = FlatEpisodes(synthetic).windows(torch.arange(10), 4)
+    a = model.act(b.observations, b.actions * 100, b.returns_to_go, b.timesteps, b.attention_mask)
+    assert (a[:, 0] >= -2).all() and (a[:, 0] <= 2).all() and (a[:, 1] >= 0).all() and (a[:, 1] <= 1).all()
+
+
+def test_policy_decrements_target_by_each_reward(synthetic):
+    model = tiny_model(synthetic)
+    policy = DTPolicy(model, num_envs=2)
+    policy.reset(np.array([100.0, 50.0]), np.array([0, 1]))
+    obs = np.zeros((2, 3), np.float32)
+    rewards = [np.array([0.0, 0.0]), np.array([3.0, -1.0]), np.array([2.5, 4.0]), np.array([1.0, 1.0])]
+    for r in rewards:
+        policy.act(obs, r, np.array([0, 1]))
+    # first reward is ignored (episode start); rtg history = target, target-3, target-5.5, target-6.5
+    assert policy.rtg[0, -4:].tolist() == pytest.approx([100.0, 97.0, 94.5, 93.5])
+    assert policy.rtg[1, -4:].tolist() == pytest.approx([50.0, 51.0, 47.0, 46.0])
+    assert policy.timesteps[0, -4:].tolist() == [0, 1, 2, 3]
+    assert policy.mask[0].tolist() == [1, 1, 1, 1]
+    # resetting one slot leaves the other alone
+    policy.reset(np.array([7.0]), np.array([1]))
+    policy.act(obs[:1], np.array([9.0]), np.array([1]))
+    assert policy.rtg[1, -1] == pytest.approx(7.0) and policy.mask[1].tolist() == [0, 0, 0, 1]
+    assert policy.rtg[0, -1] == pytest.approx(93.5)
+
+
+def test_policy_matches_model_on_the_same_window(synthetic):
+    """The batched rollout state feeds the model exactly the window the sampler would build."""
+    model = tiny_model(synthetic).eval()
+    ep = synthetic.episodes[3]
+    policy = DTPolicy(model, 1)
+    total = float(ep["rewards"].sum())
+    policy.reset(np.array([total]), np.array([0]))
+    prev_r = 0.0
+    for t in range(6):
+        a = policy.act(ep["observations"][t:t + 1], np.array([prev_r]), np.array([0]))
+        prev_r = float(ep["rewards"][t])
+    flat = FlatEpisodes(synthetic)
+    start = int(flat.starts[3])
+    b = flat.windows(torch.tensor([start + 5]), 4)
+    actions = b.actions.clone()
+    actions[:, :-1] = policy.actions[0, :-1]  # the policy's own earlier actions
+    ref = model.act(b.observations, actions, b.returns_to_go, b.timesteps, b.attention_mask)
+    np.testing.assert_allclose(a, ref.numpy(), atol=1e-5)

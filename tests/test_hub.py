@@ -1,0 +1,68 @@
+"""Model card and push, offline: the card re-parses with ModelCard.load; the upload sends exactly these files."""
+
+import json
+
+import pytest
+import torch
+from huggingface_hub import ModelCard
+
+from seqrl.errors import SeqrlError
+from seqrl.hub import EVAL_RESULTS_NAME, from_pretrained, push_to_hub, save_pretrained
+from seqrl.models.dt import DecisionTransformer
+from seqrl.training import make_spec
+from tests.conftest import TINY_DT
+
+
+class FakeApi:
+    def __init__(self):
+        self.calls = []
+
+    def create_repo(self, repo_id, exist_ok, private):
+        self.calls.append(("create_repo", repo_id))
+
+    def create_commit(self, repo_id, operations, commit_message):
+        self.calls.append(("create_commit", repo_id, operations))
+
+
+@pytest.fixture
+def saved(synthetic, tmp_path):
+    synthetic.metadata["env_id"] = "Hopper-v5"
+    torch.manual_seed(0)
+    model = DecisionTransformer(TINY_DT, make_spec(synthetic, "user/hopper-data"))
+    save_pretrained(model, tmp_path / "m")
+    results = [{"target_return": 3600.0, "returns": [1500.0, 1700.0], "mean_return": 1600.0, "std_return": 100.0,
+                "normalized_score": 49.8, "episodes": 2, "env_id": "Hopper-v5", "seed": 0}]
+    (tmp_path / "m" / EVAL_RESULTS_NAME).write_text(json.dumps(results))
+    return tmp_path / "m"
+
+
+def test_push_sends_config_weights_card_and_results(saved, tmp_path):
+    api = FakeApi()
+    files = push_to_hub(str(saved), "user/dt-hopper", api=api)
+    assert files == ["config.json", "model.safetensors", "README.md", EVAL_RESULTS_NAME]
+    (_, repo), (_, repo2, ops) = api.calls
+    assert repo == repo2 == "user/dt-hopper"
+    card_bytes = next(op.path_or_fileobj for op in ops if op.path_in_repo == "README.md")
+    (tmp_path / "README.md").write_bytes(card_bytes)
+    card = ModelCard.load(tmp_path / "README.md")
+    data = card.data.to_dict()
+    assert data["library_name"] == "seqrl"
+    assert {"reinforcement-learning", "decision-transformer", "Hopper-v5"} <= set(data["tags"])
+    assert data["datasets"] == ["user/hopper-data"]
+    metrics = data["model-index"][0]["results"][0]["metrics"]
+    assert metrics[0]["value"] == "1600.00 +/- 100.00" and metrics[1]["value"] == 49.8
+
+
+def test_load_from_a_downloaded_snapshot(saved, monkeypatch):
+    import huggingface_hub
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", lambda repo_id, allow_patterns: str(saved))
+    model = from_pretrained("user/dt-hopper")
+    assert model.spec.env_id == "Hopper-v5"
+
+
+def test_bad_model_paths(tmp_path):
+    with pytest.raises(SeqrlError, match="not a saved seqrl model"):
+        from_pretrained(str(tmp_path))
+    with pytest.raises(SeqrlError, match="not found"):
+        from_pretrained("./missing/dir/x")

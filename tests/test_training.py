@@ -1,0 +1,103 @@
+"""The trainer: exact resume, atomic checkpoints, option checks, schedule."""
+
+import json
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from seqrl.config import TrainConfig
+from seqrl.data.windows import WindowSampler
+from seqrl.errors import SeqrlError
+from seqrl.training import checkpoints, fit, lr_factor
+from tests.conftest import TINY_DT
+
+
+def cfg(out, **kw):
+    base = dict(dataset="synthetic", out=str(out), steps=6, batch_size=8, warmup_steps=2, checkpoint_every=3,
+                log_every=2, seed=3, lr=1e-3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def weights(out):
+    return load_file(str(out / "model.safetensors"))
+
+
+def test_resume_after_a_crash_ends_with_the_same_weights(synthetic, tmp_path, monkeypatch):
+    fit(cfg(tmp_path / "straight"), TINY_DT, synthetic)
+
+    calls = {"n": 0}
+    real = WindowSampler.sample
+
+    def crashing(self):
+        calls["n"] += 1
+        if calls["n"] == 5:  # after the step-3 checkpoint, during step 5
+            raise RuntimeError("simulated kill")
+        return real(self)
+
+    monkeypatch.setattr(WindowSampler, "sample", crashing)
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        fit(cfg(tmp_path / "crashed"), TINY_DT, synthetic)
+    monkeypatch.setattr(WindowSampler, "sample", real)
+    assert [p.name for p in checkpoints(tmp_path / "crashed")] == ["step-3"]
+    fit(cfg(tmp_path / "crashed", resume=True), TINY_DT, synthetic)
+
+    a, b = weights(tmp_path / "straight"), weights(tmp_path / "crashed")
+    assert a.keys() == b.keys()
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=0, rtol=0, msg=k)
+    steps = [json.loads(line)["step"] for line in (tmp_path / "crashed" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 4, 6]  # no duplicated log lines from the crashed attempt
+
+
+def test_checkpoint_contents_are_pickle_free_and_in_place(synthetic, tmp_path):
+    out = tmp_path / "run"
+    fit(cfg(out, keep_checkpoints=1), TINY_DT, synthetic)
+    assert [p.name for p in checkpoints(out)] == ["step-6"]
+    files = sorted(p.name for p in (out / "checkpoints" / "step-6").iterdir())
+    assert files == ["model.safetensors", "optimizer.pt", "rng-0.safetensors", "state.json"]
+    torch.load(out / "checkpoints" / "step-6" / "optimizer.pt", weights_only=True)  # loads without unpickling code
+    config = json.loads((out / "config.json").read_text())
+    assert config["algo"] == "dt" and config["training"]["steps"] == 6 and config["training"]["trained_steps"] == 6
+    assert config["data"]["obs_dim"] == 3 and len(config["data"]["state_mean"]) == 3
+
+
+def test_incomplete_checkpoint_is_ignored(synthetic, tmp_path):
+    out = tmp_path / "run"
+    fit(cfg(out, steps=3), TINY_DT, synthetic)
+    (out / "checkpoints" / ".tmp-step-6").mkdir()  # what a kill during a save leaves
+    assert [p.name for p in checkpoints(out)] == ["step-3"]
+
+
+def test_refuses_to_overwrite_a_run_and_checks_resume_options(synthetic, tmp_path):
+    out = tmp_path / "run"
+    fit(cfg(out, steps=3), TINY_DT, synthetic)
+    with pytest.raises(SeqrlError, match="already holds a run"):
+        fit(cfg(out, steps=3), TINY_DT, synthetic)
+    with pytest.raises(SeqrlError, match="--lr"):
+        fit(cfg(out, steps=6, lr=5e-4, resume=True), TINY_DT, synthetic)
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"steps": 0}, "--steps must be > 0"), ({"schedule": "linear"}, "--schedule must be one of"),
+    ({"mixed_precision": "int8"}, "--mixed-precision"), ({"batch_size": -1}, "--batch-size"),
+])
+def test_bad_options(synthetic, tmp_path, kw, message):
+    with pytest.raises(SeqrlError, match=message):
+        fit(cfg(tmp_path / "x", **kw), TINY_DT, synthetic)
+    assert not (tmp_path / "x").exists()
+
+
+def test_lr_schedule():
+    c = TrainConfig(warmup_steps=10, steps=110, schedule="cosine")
+    assert lr_factor(0, c) == pytest.approx(0.1) and lr_factor(9, c) == pytest.approx(1.0)
+    assert lr_factor(10, c) == pytest.approx(1.0) and lr_factor(110, c) == pytest.approx(0.1)
+    assert lr_factor(60, c) == pytest.approx(0.55)
+    assert lr_factor(500, TrainConfig(warmup_steps=10)) == 1.0
+
+
+def test_bf16_mixed_precision_trains(synthetic, tmp_path):
+    fit(cfg(tmp_path / "bf16", steps=2, mixed_precision="bf16"), TINY_DT, synthetic)
+    w = weights(tmp_path / "bf16")
+    assert all(torch.isfinite(v).all() and v.dtype == torch.float32 for v in w.values())
