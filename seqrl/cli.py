@@ -81,7 +81,8 @@ def cmd_collect(argv: Sequence[str], prog: str) -> int:
     from seqrl.data.collect import collect
 
     path, data = collect(cfg.env, cfg.policy, cfg.episodes, cfg.out or None, cfg.seed, cfg.num_envs,
-                         parse_json_object(cfg.env_kwargs, "--env-kwargs"), cfg.target, cfg.max_episode_steps)
+                         parse_json_object(cfg.env_kwargs, "--env-kwargs"), cfg.target, cfg.max_episode_steps,
+                         cfg.expert_gain)
     print(f"wrote {path}")
     _print_summary(data.summary())
     return 0

@@ -125,6 +125,8 @@ class CollectConfig:
     """Target return for a model:DIR policy (default: the best return in its training data)."""
     max_episode_steps: Optional[int] = None
     """Override the env's time limit."""
+    expert_gain: float = 1.0
+    """Scale the scripted expert's proportional gain (> 1 over-drives the joints: a deterministic lower-return controller, like an early checkpoint)."""
 
 
 # ---------------------------------------------------------------- dataclass -> argparse

@@ -101,3 +101,17 @@ def test_bf16_mixed_precision_trains(synthetic, tmp_path):
     fit(cfg(tmp_path / "bf16", steps=2, mixed_precision="bf16"), TINY_DT, synthetic)
     w = weights(tmp_path / "bf16")
     assert all(torch.isfinite(v).all() and v.dtype == torch.float32 for v in w.values())
+
+
+@pytest.mark.parametrize("tracker", ["tensorboard", "wandb"])
+def test_trackers_log_offline(synthetic, tmp_path, monkeypatch, tracker):
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    out = tmp_path / "run"
+    fit(cfg(out, steps=2, log_every=1, log_with=tracker), TINY_DT, synthetic)
+    if tracker == "tensorboard":
+        assert list(out.rglob("events.out.tfevents.*"))
+    else:
+        runs = list((tmp_path / "wandb").glob("offline-run-*"))
+        assert runs and list(runs[0].glob("*.wandb"))

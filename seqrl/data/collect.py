@@ -17,11 +17,13 @@ from seqrl.errors import SeqrlError
 from seqrl.evaluation.rollout import rollout
 
 
-def reacher_expert(obs: np.ndarray) -> np.ndarray:
+def reacher_expert(obs: np.ndarray, gain: float = 1.0) -> np.ndarray:
     """Reacher-v5: two-link inverse kinematics to the target, then a PD controller on the joint angles.
 
     obs [M, 10]: cos q (2), sin q (2), target xy (2), joint velocities (2), fingertip - target xy (2).
-    Links: 0.1 (shoulder to elbow) and 0.11 (elbow to fingertip).
+    Links: 0.1 (shoulder to elbow) and 0.11 (elbow to fingertip). `gain` scales the proportional
+    gain: above 1 the joints are over-driven and oscillate, a deterministic lower-quality controller
+    (x2: about -9, x4: -18, x8: -40), like an early training checkpoint.
     """
     l1, l2 = 0.1, 0.11
     q = np.arctan2(obs[:, 2:4], obs[:, 0:2])  # [M, 2]
@@ -36,11 +38,11 @@ def reacher_expert(obs: np.ndarray) -> np.ndarray:
         cost = np.abs(err[:, 1])
         best = (err, cost) if best is None else (np.where((cost < best[1])[:, None], err, best[0]),
                                                  np.minimum(cost, best[1]))
-    torque = 0.5 * best[0] - 0.1 * obs[:, 6:8]  # gains tuned: return -4.6 vs random -43
+    torque = gain * 0.5 * best[0] - 0.1 * obs[:, 6:8]  # at gain 1: return -4.6 (random: -43)
     return np.clip(torque, -1.0, 1.0).astype(np.float32)
 
 
-EXPERTS: dict[str, Callable[[np.ndarray], np.ndarray]] = {"Reacher-v5": reacher_expert, "Reacher-v4": reacher_expert}
+EXPERTS: dict[str, Callable[..., np.ndarray]] = {"Reacher-v5": reacher_expert, "Reacher-v4": reacher_expert}
 
 
 class RandomPolicy:
@@ -60,8 +62,9 @@ class RandomPolicy:
 class ScriptedPolicy:
     """A scripted controller, optionally with Gaussian action noise of std `noise` clipped to the bounds."""
 
-    def __init__(self, controller: Callable[[np.ndarray], np.ndarray], action_space: Any, noise: float, seed: int):
-        self.controller, self.noise = controller, noise
+    def __init__(self, controller: Callable[..., np.ndarray], action_space: Any, noise: float, seed: int,
+                 gain: float = 1.0):
+        self.controller, self.noise, self.gain = controller, noise, gain
         self.low, self.high = action_space.low, action_space.high
         self.rng = np.random.default_rng(seed)
 
@@ -69,14 +72,14 @@ class ScriptedPolicy:
         pass
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
-        a = self.controller(obs)
+        a = self.controller(obs, gain=self.gain)
         if self.noise > 0:
             a = a + self.rng.normal(0.0, self.noise, size=a.shape)
         return np.clip(a, self.low, self.high).astype(np.float32)
 
 
 def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int, num_envs: int,
-                          target: Optional[float]) -> tuple[Any, float]:
+                          target: Optional[float], expert_gain: float = 1.0) -> tuple[Any, float]:
     """Parse --policy into (policy, target to command)."""
     kind, _, arg = spec.partition(":")
     if kind == "random" and not arg:
@@ -90,7 +93,9 @@ def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int, num_envs:
             raise SeqrlError(f"--policy expert:NOISE_STD needs a number, got {arg!r}") from None
         if noise < 0:
             raise SeqrlError(f"--policy expert:NOISE_STD must be >= 0, got {noise}")
-        return ScriptedPolicy(EXPERTS[env_id], env.action_space, noise, seed), 0.0
+        if expert_gain <= 0:
+            raise SeqrlError(f"--expert-gain must be > 0, got {expert_gain}")
+        return ScriptedPolicy(EXPERTS[env_id], env.action_space, noise, seed, expert_gain), 0.0
     if kind == "model" and arg:
         from seqrl.heads import make_policy
         from seqrl.hub import from_pretrained
@@ -102,7 +107,7 @@ def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int, num_envs:
 
 def collect(env_id: str, policy_spec: str, episodes: int, out: Optional[str] = None, seed: int = 0, num_envs: int = 8,
             env_kwargs: Optional[dict[str, Any]] = None, target: Optional[float] = None,
-            max_episode_steps: Optional[int] = None) -> tuple[Path, Episodes]:
+            max_episode_steps: Optional[int] = None, expert_gain: float = 1.0) -> tuple[Path, Episodes]:
     """Roll out a behaviour policy and save the episodes as a seqrl dataset."""
     if episodes <= 0:
         raise SeqrlError(f"--episodes must be > 0; got {episodes}")
@@ -110,14 +115,15 @@ def collect(env_id: str, policy_spec: str, episodes: int, out: Optional[str] = N
     if out_path.exists():
         raise SeqrlError(f"{out_path} already exists; choose another --out or remove it")
     env = make_env(env_id, env_kwargs, max_episode_steps)
-    policy, cmd_target = make_behaviour_policy(policy_spec, env_id, env, seed, num_envs, target)
+    policy, cmd_target = make_behaviour_policy(policy_spec, env_id, env, seed, num_envs, target, expert_gain)
     res = rollout(policy, env_id, episodes, target=cmd_target, num_envs=num_envs, seed=seed, env_kwargs=env_kwargs,
                   max_episode_steps=max_episode_steps, record=True)
     md = complete_metadata({"env_id": env_id, "env_kwargs": dict(env_kwargs or {}),
                             "observation_space": space_to_json(env.observation_space),
                             "action_space": space_to_json(env.action_space),
                             "max_episode_steps": max_episode_steps or env_max_steps(env),
-                            "source": f"seqrl collect --policy {policy_spec} --seed {seed}",
+                            "source": f"seqrl collect --policy {policy_spec} --seed {seed}"
+                            + (f" --expert-gain {expert_gain:g}" if expert_gain != 1.0 else ""),
                             "format": "seqrl"}, None)
     env.close()
     data = Episodes(res.episodes or [], md)
