@@ -12,8 +12,10 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
-from seqrl.config import (CollectConfig, EvalConfig, OneLineParser, TrainConfig, add_dataclass_args,
-                          config_from_args, parse_json_object, to_jsonable)
+import numpy as np
+
+from seqrl.config import (CollectConfig, EvalConfig, OneLineParser, SweepConfig, TrainConfig, add_dataclass_args,
+                          config_from_args, parse_json_object)
 from seqrl.errors import SeqrlError
 
 
@@ -26,11 +28,14 @@ def cmd_train(argv: Sequence[str], prog: str) -> int:
     head = get_head(known.algo)
     parser = OneLineParser(prog=prog, description=f"Train a seqrl head offline ({', '.join(HEADS)}).")
     add_dataclass_args(parser, TrainConfig)
+    parser.set_defaults(**{f"_default_{k}": v for k, v in head.train_defaults.items()})
     group = parser.add_argument_group(f"{known.algo} model options")
-    add_dataclass_args(group, head.config_cls)  # type: ignore[arg-type]
+    add_dataclass_args(group, head.config_cls, exclude=tuple(head.settings))  # type: ignore[arg-type]
     ns = parser.parse_args(argv)
     cfg = config_from_args(TrainConfig, ns)
-    model_cfg = config_from_args(head.config_cls, ns)
+    from seqrl.heads import model_config
+
+    model_cfg = model_config(known.algo, **vars(config_from_args(head.config_cls, ns, exclude=tuple(head.settings))))
     from seqrl.training import fit
 
     out = fit(cfg, model_cfg)
@@ -58,9 +63,11 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
         raise SeqrlError("the model does not record its env; pass --env")
     if cfg.env is None and not env_kwargs:
         env_kwargs = model.spec.env_kwargs
-    targets = cfg.target or [model.spec.return_max]
+    targets = list(cfg.target) + [denormalize(s, model.spec) for s in cfg.target_normalized]
+    targets = targets or [model.spec.return_max]
     results = evaluate(model, env_id, targets, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed,
-                       env_kwargs=env_kwargs, max_episode_steps=cfg.max_episode_steps, video_dir=cfg.video)
+                       env_kwargs=env_kwargs, max_episode_steps=cfg.max_episode_steps, video_dir=cfg.video,
+                       policy_options={"hold_target": cfg.hold_target, "goal": cfg.goal})
     print(format_table(results))
     text = json.dumps(results, indent=2)
     if cfg.json:
@@ -69,6 +76,53 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
     model_dir = resolve_model_dir(cfg.model)
     if os.access(model_dir, os.W_OK) and Path(cfg.model).is_dir():
         _write_atomic(model_dir / EVAL_RESULTS_NAME, text)  # the Hub card's model-index reads this
+    return 0
+
+
+def cmd_sweep(argv: Sequence[str], prog: str) -> int:
+    parser = OneLineParser(prog=prog, description="Evaluate a model over many target returns: CSV, JSON and a plot.")
+    add_dataclass_args(parser, SweepConfig, positional=("model",))
+    cfg = config_from_args(SweepConfig, parser.parse_args(argv))
+    if bool(cfg.targets) == bool(cfg.target_range):
+        raise SeqrlError("give exactly one of --targets or --target-range")
+    if cfg.target_range:
+        lo, hi, n = cfg.target_range
+        if n < 2 or n != int(n):
+            raise SeqrlError(f"--target-range N must be an integer >= 2; got {n}")
+        targets = [float(x) for x in np.linspace(lo, hi, int(n))]
+    else:
+        targets = list(cfg.targets)
+    if cfg.episodes <= 0 or cfg.num_envs <= 0:
+        raise SeqrlError("--episodes and --num-envs must be > 0")
+    env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    from accelerate import PartialState
+
+    from seqrl.evaluation.sweep import sweep, write_outputs
+    from seqrl.hub import from_pretrained, resolve_model_dir
+
+    model = from_pretrained(cfg.model)
+    env_id = cfg.env or model.spec.env_id
+    if not env_id:
+        raise SeqrlError("the model does not record its env; pass --env")
+    if cfg.env is None and not env_kwargs:
+        env_kwargs = model.spec.env_kwargs
+    rows = sweep(model, env_id, targets, list(cfg.seeds), cfg.episodes, cfg.num_envs, env_kwargs,
+                 cfg.max_episode_steps, {"hold_target": cfg.hold_target})
+    if PartialState().is_main_process:
+        out = Path(cfg.out) if cfg.out else resolve_model_dir(cfg.model) / "sweep"
+        paths = write_outputs(rows, out, model.spec, env_id)
+        print(f"{'target':>10} {'mean':>10} {'std':>8} {'normalized':>10}  (over seeds {list(cfg.seeds)})")
+        for t in targets:
+            cell = [r for r in rows if r["target"] == t]
+            rets = np.concatenate([r["returns"] for r in cell])
+            ns = cell[0]["normalized_score"]
+            norm = "-" if ns is None else f"{np.mean([r['normalized_score'] for r in cell]):.1f}"
+            print(f"{t:>10.1f} {rets.mean():>10.1f} {rets.std():>8.1f} {norm:>10}")
+        print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 
 
@@ -130,7 +184,15 @@ def cmd_push(argv: Sequence[str], prog: str) -> int:
     return 0
 
 
-COMMANDS = {"train": cmd_train, "eval": cmd_eval, "collect": cmd_collect, "data": cmd_data, "push": cmd_push}
+COMMANDS = {"train": cmd_train, "eval": cmd_eval, "sweep": cmd_sweep, "collect": cmd_collect, "data": cmd_data,
+            "push": cmd_push}
+
+
+def denormalize(score: float, spec) -> float:
+    """Normalized score -> raw return, from the model's reference returns."""
+    if spec.ref_min_return is None or spec.ref_max_return is None:
+        raise SeqrlError("--target-normalized needs reference returns, which this model's data does not have")
+    return spec.ref_min_return + score / 100.0 * (spec.ref_max_return - spec.ref_min_return)
 
 
 def _print_summary(s: dict) -> None:

@@ -71,6 +71,8 @@ class TrainConfig:
     """Experiment tracker: none, wandb (offline unless WANDB_MODE is set) or tensorboard."""
     env: Optional[str] = None
     """Gymnasium env id of the data, if the dataset does not record it."""
+    top_percent: float = 100.0
+    """Train only on the best X%% of episodes by return (filtered BC with --algo bc: 10, 25, 40; 100 = all)."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
 
@@ -87,6 +89,12 @@ class EvalConfig:
     """JSON object of keyword arguments for gymnasium.make."""
     target: list[float] = field(default_factory=list)
     """Target return (raw reward units); repeat for a small return-conditioning sweep. Default: the best return in the training data."""
+    target_normalized: list[float] = field(default_factory=list)
+    """Target as a normalized score (0 = random, 100 = expert reference return); repeatable."""
+    hold_target: bool = False
+    """RvS-R: keep w = target / H constant (the paper's form) instead of decrementing it by rewards."""
+    goal: Optional[list[float]] = None
+    """RvS-G: the goal, one value per goal dimension (repeat --goal V for each)."""
     episodes: int = 10
     """Episodes per target."""
     num_envs: int = 10
@@ -129,6 +137,36 @@ class CollectConfig:
     """Scale the scripted expert's proportional gain (> 1 over-drives the joints: a deterministic lower-return controller, like an early checkpoint)."""
 
 
+@dataclass(frozen=True)
+class SweepConfig:
+    """Options of `seqrl sweep`: achieved vs commanded return."""
+
+    model: str = ""
+    """A saved model directory or a Hub repo id."""
+    env: Optional[str] = None
+    """Gymnasium env id (default: the env the model was trained for)."""
+    env_kwargs: str = "{}"
+    """JSON object of keyword arguments for gymnasium.make."""
+    targets: list[float] = field(default_factory=list, metadata={"nargs": "+"})
+    """Commanded returns, e.g. --targets 500 1000 2000."""
+    target_range: list[float] = field(default_factory=list, metadata={"nargs": 3})
+    """LO HI N: N evenly spaced targets from LO to HI (instead of --targets)."""
+    seeds: list[int] = field(default_factory=lambda: [0], metadata={"nargs": "+"})
+    """Evaluation seeds; each seed runs --episodes episodes per target."""
+    episodes: int = 10
+    """Episodes per target and seed."""
+    num_envs: int = 10
+    """Environments stepped together."""
+    max_episode_steps: Optional[int] = None
+    """Override the env's time limit."""
+    hold_target: bool = False
+    """RvS-R: constant w = target / H instead of the decremented form."""
+    out: str = ""
+    """Output directory for sweep.csv, sweep.json and sweep.png (default: MODEL/sweep)."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+
+
 # ---------------------------------------------------------------- dataclass -> argparse
 
 
@@ -156,11 +194,14 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: tuple[str, ...] = ()) -> None:
-    """Add one --option per field of `cls` (fields named in `positional` become positionals)."""
+def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: tuple[str, ...] = (),
+                       exclude: tuple[str, ...] = ()) -> None:
+    """Add one --option per field of `cls` (fields in `positional` become positionals; `exclude` are skipped)."""
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
+        if f.name in exclude:
+            continue
         tp = hints[f.name]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         kwargs: dict[str, Any] = {"help": docs.get(f.name, ""), "dest": f.name}
@@ -171,6 +212,8 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: t
             origin, args = typing.get_origin(tp), typing.get_args(tp)
         if tp is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
+        elif origin is list and f.metadata.get("nargs"):
+            kwargs.update(type=args[0], nargs=f.metadata["nargs"])
         elif origin is list:
             kwargs.update(type=args[0], action="append")
         elif origin is tuple:
@@ -186,10 +229,12 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: t
         parser.set_defaults(**{f"_default_{f.name}": default})
 
 
-def config_from_args(cls: type, ns: argparse.Namespace) -> Any:
-    """Build `cls` from parsed args; options left out keep the dataclass default."""
+def config_from_args(cls: type, ns: argparse.Namespace, exclude: tuple[str, ...] = ()) -> Any:
+    """Build `cls` from parsed args; options left out keep their default; `exclude`d fields keep the class default."""
     values = {}
     for f in dataclasses.fields(cls):
+        if f.name in exclude:
+            continue
         v = getattr(ns, f.name, None)
         if v is None:
             v = getattr(ns, f"_default_{f.name}")

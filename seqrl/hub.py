@@ -27,16 +27,9 @@ WEIGHTS_NAME = "model.safetensors"
 EVAL_RESULTS_NAME = "eval_results.json"
 
 
-def algo_of(model: torch.nn.Module) -> str:
-    from seqrl.heads import HEADS
-
-    for name, head in HEADS.items():
-        if isinstance(model, head.model_cls):
-            return name
-    raise SeqrlError(f"not a seqrl model: {type(model).__name__}")
-
-
 def model_config_dict(model: torch.nn.Module, training: Optional[dict[str, Any]] = None) -> dict[str, Any]:
+    from seqrl.heads import algo_of
+
     return {"seqrl_version": __version__, "algo": algo_of(model), "model": dataclasses.asdict(model.cfg),
             "data": model.spec.to_dict(), "training": training or {}}
 

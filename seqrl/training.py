@@ -25,6 +25,7 @@ from seqrl.config import TrainConfig, check_choice, check_positive, to_jsonable
 from seqrl.data.episodes import Episodes
 from seqrl.data.importers import load_source
 from seqrl.data.spec import DataSpec
+from seqrl.data.targets import top_percent_episodes
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.heads import get_head
@@ -55,10 +56,20 @@ def make_spec(data: Episodes, source: str, max_ep_len: Optional[int] = None) -> 
     return DataSpec(
         obs_dim=obs.shape[1], act_dim=act_dim, discrete=discrete, num_actions=n, action_low=low, action_high=high,
         state_mean=obs.mean(0).tolist(), state_std=np.maximum(obs.std(0), 1e-6).tolist(),
-        max_ep_len=max(max_ep_len or md.get("max_episode_steps") or 0, longest),
+        max_ep_len=max(max_ep_len or md.get("max_episode_steps") or 0, longest), longest_episode=longest,
+        reward_scale=max(float(np.mean(np.abs(np.concatenate([e["rewards"] for e in data.episodes])))), 1e-6),
         env_id=md.get("env_id"), env_kwargs=md.get("env_kwargs", {}), dataset=source,
         return_min=float(returns.min()), return_mean=float(returns.mean()), return_max=float(returns.max()),
         ref_min_return=md.get("ref_min_return"), ref_max_return=md.get("ref_max_return"))
+
+
+def top_percent_weights(data: Episodes, percent: float) -> Optional[torch.Tensor]:
+    """Per-step sampling weights keeping only the best `percent`% episodes (None: all, uniform)."""
+    if percent >= 100:
+        return None
+    keep = np.zeros(len(data), dtype=np.float32)
+    keep[top_percent_episodes(data.returns, percent)] = 1.0
+    return torch.from_numpy(np.repeat(keep, data.lengths))
 
 
 def check_train_config(cfg: TrainConfig) -> None:
@@ -76,6 +87,8 @@ def check_train_config(cfg: TrainConfig) -> None:
     check_positive(cfg.eval_episodes, "--eval-episodes")
     check_positive(cfg.log_every, "--log-every")
     check_positive(cfg.threads, "--threads", allow_zero=True)
+    if not 0 < cfg.top_percent <= 100:
+        raise SeqrlError(f"--top-percent must be in (0, 100]; got {cfg.top_percent}")
     check_choice(cfg.schedule, ("constant", "cosine"), "--schedule")
     check_choice(cfg.mixed_precision, ("no", "bf16", "fp16"), "--mixed-precision")
     check_choice(cfg.log_with, ("none", "wandb", "tensorboard"), "--log-with")
@@ -144,7 +157,9 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
     model, optimizer = accelerator.prepare(model, optimizer)
     flat = FlatEpisodes(data)
     sampler = WindowSampler(flat, model_cfg.context_len, cfg.batch_size,
-                            seed=cfg.seed * 7919 + accelerator.process_index)
+                            seed=cfg.seed * 7919 + accelerator.process_index,
+                            weights=top_percent_weights(data, cfg.top_percent),
+                            hindsight_goals=getattr(model_cfg, "conditioning", None) == "goal")
     training_dict = to_jsonable(replace(cfg, resume=False))
 
     start = 0

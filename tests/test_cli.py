@@ -113,3 +113,22 @@ def test_data_info_and_merge(reacher_data, tmp_path):
     r = seqrl("data", "merge", str(reacher_data), str(reacher_data), "--out", str(tmp_path / "m"))
     assert r.returncode == 0, r.stderr
     assert json.loads(seqrl("data", "info", str(tmp_path / "m"), "--json").stdout)["episodes"] == 48
+
+
+def test_sweep_outputs(trained, tmp_path):
+    import csv
+
+    out = tmp_path / "sweep"
+    r = seqrl("sweep", str(trained), "--target-range", "-40", "-5", "3", "--seeds", "0", "1", "--episodes", "2",
+              "--num-envs", "2", "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader(open(out / "sweep.csv")))
+    assert [(float(x["target"]), int(x["seed"])) for x in rows] == [(-40, 0), (-40, 1), (-22.5, 0), (-22.5, 1),
+                                                                     (-5, 0), (-5, 1)]
+    assert all(len(x["returns"].split(";")) == 2 for x in rows)
+    data = json.loads((out / "sweep.json").read_text())
+    assert set(data["rows"][0]) == {"target", "seed", "mean", "std", "normalized_score", "episodes", "returns"}
+    assert data["data_return_max"] > data["data_return_min"]
+    assert (out / "sweep.png").read_bytes()[:4] == b"\x89PNG"
+    bad = seqrl("sweep", str(trained), "--targets", "1", "--target-range", "0", "1", "2")
+    assert bad.returncode == 1 and "exactly one of" in bad.stderr

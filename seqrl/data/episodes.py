@@ -74,6 +74,7 @@ class Episodes:
         })
         columns = {k: [e[k] for e in self.episodes] for k in FIELDS}
         ds = datasets.Dataset.from_dict(columns, features=features)
+        datasets.disable_progress_bars()
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
         try:
@@ -118,8 +119,9 @@ class Episodes:
             "return_min": float(r.min()), "return_mean": float(r.mean()), "return_max": float(r.max()),
             "length_mean": float(self.lengths.mean()),
         }
-        for k in ("min", "mean", "max"):
-            out[f"normalized_{k}"] = normalized_score(out[f"return_{k}"], lo, hi)
+        if lo is not None and hi is not None:
+            for k in ("min", "mean", "max"):
+                out[f"normalized_{k}"] = normalized_score(out[f"return_{k}"], lo, hi)
         return out
 
 

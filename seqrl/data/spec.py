@@ -35,6 +35,10 @@ class DataSpec:
     """Per-dimension standard deviation of observations (floored at 1e-6)."""
     max_ep_len: int = 1000
     """Longest episode the timestep embedding covers (env time limit, or the longest in the data)."""
+    longest_episode: int = 1000
+    """Steps of the longest episode in the data (RvS-R's horizon H)."""
+    reward_scale: float = 1.0
+    """Mean absolute reward per step in the data (RvS-R divides its average return-to-go by it)."""
     env_id: Optional[str] = None
     """Gymnasium env id the data came from."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)

@@ -29,3 +29,26 @@ def flat_returns_to_go(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
 def decrement_target(target: np.ndarray, reward: np.ndarray) -> np.ndarray:
     """The return still to collect after receiving `reward`: R_{t+1} = R_t - r_t.  [N] -> [N]."""
     return np.asarray(target, dtype=np.float64) - np.asarray(reward, dtype=np.float64)
+
+
+def average_reward_to_go(returns_to_go, timesteps, horizon: int):
+    """RvS-R's outcome: w_t = R_t / (H - t), the reward still to come per remaining step of a horizon H.
+
+    returns_to_go, timesteps: [...] numpy arrays or torch tensors of one shape; steps at or past H divide by 1.
+    """
+    return returns_to_go / (horizon - timesteps).clip(min=1)
+
+
+def hindsight_goal_indices(index: np.ndarray, episode_end: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """RvS-G relabelling: a goal step drawn uniformly from the same episode's future, [index, end - 1].
+
+    index: [B] flat step; episode_end: [B] exclusive end of its episode; u: [B] uniform in [0, 1).
+    """
+    span = np.asarray(episode_end) - np.asarray(index)
+    return np.asarray(index) + np.minimum(np.floor(np.asarray(u) * span).astype(np.int64), span - 1)
+
+
+def top_percent_episodes(returns: np.ndarray, percent: float) -> np.ndarray:
+    """Indices of the best `percent`% episodes by return (at least one), for filtered BC.  [E] -> [M]"""
+    k = max(1, int(np.ceil(len(returns) * percent / 100.0)))
+    return np.sort(np.argsort(-np.asarray(returns), kind="stable")[:k])

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from seqrl.data.episodes import Episodes
-from seqrl.data.targets import flat_returns_to_go
+from seqrl.data.targets import flat_returns_to_go, hindsight_goal_indices
 
 
 @dataclass
@@ -29,9 +29,11 @@ class Batch:
     timesteps: torch.Tensor  # [B, K] int64, step index within the episode
     terminations: torch.Tensor  # [B, K] bool
     attention_mask: torch.Tensor  # [B, K] int64, 1 = valid
+    goals: Optional[torch.Tensor] = None  # [B, obs_dim] raw observation of a hindsight goal step (RvS-G), or None
 
     def to(self, device: torch.device | str) -> "Batch":
-        return Batch(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
+        return Batch(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
+                        for f in fields(self)})
 
 
 class FlatEpisodes:
@@ -52,6 +54,7 @@ class FlatEpisodes:
         self.terminations = torch.from_numpy(cat("terminations").astype(bool))  # [N]
         episode_of = np.repeat(np.arange(len(eps)), lengths)
         self.episode_start = torch.from_numpy(self.starts[episode_of])  # [N] flat index of the step's episode start
+        self.episode_end = torch.from_numpy(self.ends[episode_of])  # [N] exclusive end of the step's episode
         self.timesteps = torch.arange(len(rewards)) - self.episode_start  # [N]
 
     def __len__(self) -> int:
@@ -84,11 +87,12 @@ class WindowSampler:
     """Draws batches of windows with its own torch.Generator, so a resumed run draws the same batches."""
 
     def __init__(self, flat: FlatEpisodes, context_len: int, batch_size: int, seed: int,
-                 weights: Optional[torch.Tensor] = None):
+                 weights: Optional[torch.Tensor] = None, hindsight_goals: bool = False):
         self.flat = flat
         self.context_len = context_len
         self.batch_size = batch_size
         self.weights = weights  # [N] optional per-step sampling weights (e.g. %BC filtering); None = uniform
+        self.hindsight_goals = hindsight_goals
         self.generator = torch.Generator().manual_seed(seed)
 
     def sample(self) -> Batch:
@@ -96,7 +100,12 @@ class WindowSampler:
             last = torch.randint(len(self.flat), (self.batch_size,), generator=self.generator)
         else:
             last = torch.multinomial(self.weights, self.batch_size, replacement=True, generator=self.generator)
-        return self.flat.windows(last, self.context_len)
+        batch = self.flat.windows(last, self.context_len)
+        if self.hindsight_goals:
+            u = torch.rand(self.batch_size, generator=self.generator, dtype=torch.float64)
+            goal = hindsight_goal_indices(last.numpy(), self.flat.episode_end[last].numpy(), u.numpy())
+            batch.goals = self.flat.observations[torch.from_numpy(goal)]
+        return batch
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {"generator": self.generator.get_state()}

@@ -15,12 +15,12 @@ from seqrl.heads import make_policy
 
 def evaluate(model: torch.nn.Module, env_id: str, targets: list[float], episodes: int = 10, num_envs: int = 10,
              seed: int = 0, env_kwargs: Optional[dict[str, Any]] = None, max_episode_steps: Optional[int] = None,
-             video_dir: Optional[str] = None) -> list[dict[str, Any]]:
+             video_dir: Optional[str] = None, policy_options: Optional[dict[str, Any]] = None) -> list[dict[str, Any]]:
     """Roll out `episodes` episodes per target; targets are raw returns, decremented by each reward."""
     spec = model.spec
     results = []
     for target in targets:
-        policy = make_policy(model, max(1, min(num_envs, episodes)))
+        policy = make_policy(model, max(1, min(num_envs, episodes)), **(policy_options or {}))
         res = rollout(policy, env_id, episodes, target=target, num_envs=num_envs, seed=seed, env_kwargs=env_kwargs,
                       max_episode_steps=max_episode_steps, render=video_dir is not None)
         mean = float(np.mean(res.returns))

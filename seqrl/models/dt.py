@@ -12,6 +12,7 @@ from torch import nn
 
 from seqrl.data.spec import DataSpec
 from seqrl.data.windows import Batch
+from seqrl.models.actions import UnitActions
 from seqrl.models.backbone import gpt2_backbone, run_backbone
 
 
@@ -59,31 +60,12 @@ class DecisionTransformer(nn.Module):
         else:
             self.embed_action = nn.Linear(spec.act_dim, h)
             self.predict_action = nn.Linear(h, spec.act_dim)
-            low = torch.tensor(spec.action_low, dtype=torch.float32)
-            high = torch.tensor(spec.action_high, dtype=torch.float32)
-            self.bounded = bool(torch.isfinite(low).all() and torch.isfinite(high).all())
-            self.register_buffer("action_low", low, persistent=False)
-            self.register_buffer("action_high", high, persistent=False)
+            self.units = UnitActions(spec)
         self.embed_return = nn.Linear(1, h)
         self.embed_state = nn.Linear(spec.obs_dim, h)
         self.embed_timestep = nn.Embedding(spec.max_ep_len, h)
         self.embed_ln = nn.LayerNorm(h)
         self.gpt = gpt2_backbone(h, cfg.n_layer, cfg.n_head, cfg.dropout, cfg.activation, 3 * cfg.context_len)
-
-    # ---------------------------------------------------------------- action units
-
-    def to_unit(self, actions: torch.Tensor) -> torch.Tensor:
-        """Raw continuous actions -> [-1, 1] (identity for unbounded spaces).  [..., act_dim]"""
-        if not self.bounded:
-            return actions
-        unit = 2 * (actions - self.action_low) / (self.action_high - self.action_low) - 1
-        return unit.clamp(-1, 1)
-
-    def from_unit(self, unit: torch.Tensor) -> torch.Tensor:
-        """[-1, 1] -> raw actions in the env's bounds.  [..., act_dim]"""
-        if not self.bounded:
-            return unit
-        return self.action_low + (unit + 1) * 0.5 * (self.action_high - self.action_low)
 
     # ---------------------------------------------------------------- model
 
@@ -99,7 +81,7 @@ class DecisionTransformer(nn.Module):
         b, k = attention_mask.shape
         s = (observations - self.state_mean) / self.state_std
         r = (returns_to_go / self.cfg.return_scale).unsqueeze(-1)
-        a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.to_unit(actions))
+        a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.units.to_unit(actions))
         time = self.embed_timestep(timesteps.clamp(0, self.spec.max_ep_len - 1))
         tokens = torch.stack([self.embed_return(r) + time, self.embed_state(s) + time, a + time], dim=2)  # [B, K, 3, H]
         tokens = self.embed_ln(tokens.reshape(b, 3 * k, -1))
@@ -120,7 +102,7 @@ class DecisionTransformer(nn.Module):
         if self.spec.discrete:
             loss = F.cross_entropy(pred[valid].float(), batch.actions[valid])
         else:
-            loss = F.mse_loss(pred[valid].float(), self.to_unit(batch.actions)[valid])
+            loss = F.mse_loss(pred[valid].float(), self.units.to_unit(batch.actions)[valid])
         return HeadOutput(loss=loss, metrics={"action_loss": loss.detach()})
 
     @torch.no_grad()
@@ -135,7 +117,7 @@ class DecisionTransformer(nn.Module):
         """Action for the last step of each window: raw continuous [B, act_dim] or ints [B] (greedy)."""
         out = self.action_output(self.hidden_states(observations, actions, returns_to_go, timesteps,
                                                     attention_mask)[:, -1])
-        return out.argmax(-1) if self.spec.discrete else self.from_unit(out)
+        return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
 
 
 class DTPolicy:

@@ -1,0 +1,159 @@
+"""RvS (Emmons et al., 2022) and behaviour cloning: one MLP policy pi(a | s, w).
+
+w is the average reward-to-go (RvS-R), a hindsight goal (RvS-G) or nothing (BC; %BC is BC on the
+top episodes, chosen by the trainer's --top-percent). Continuous actions: Gaussian with a
+state-independent log-std trained by NLL, the mean (tanh, in [-1, 1] units) used at evaluation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from seqrl.data.spec import DataSpec
+from seqrl.data.targets import average_reward_to_go
+from seqrl.data.windows import Batch
+from seqrl.errors import SeqrlError
+from seqrl.models.actions import UnitActions
+from seqrl.models.dt import HeadOutput
+
+
+@dataclass(frozen=True)
+class RvSConfig:
+    """RvS / BC hyperparameters (defaults: the RvS paper's MLP)."""
+
+    hidden_dim: int = 1024
+    """Width of each hidden layer."""
+    n_layers: int = 2
+    """Number of hidden ReLU layers."""
+    dropout: float = 0.0
+    """Dropout after each hidden layer."""
+    conditioning: str = "reward"
+    """What the policy is conditioned on: reward (RvS-R), goal (RvS-G) or none (BC). Set by --algo."""
+    goal_dims: list[int] = field(default_factory=list)
+    """Observation dimensions that form the goal for RvS-G (empty: the whole observation)."""
+
+    @property
+    def context_len(self) -> int:
+        """RvS sees one step: windows of length 1."""
+        return 1
+
+
+class RvSModel(nn.Module):
+    def __init__(self, cfg: RvSConfig, spec: DataSpec):
+        super().__init__()
+        if cfg.conditioning not in ("reward", "goal", "none"):
+            raise SeqrlError(f"conditioning must be reward, goal or none; got {cfg.conditioning!r}")
+        self.cfg, self.spec = cfg, spec
+        mean, std = spec.mean_std()
+        self.register_buffer("state_mean", torch.from_numpy(mean), persistent=False)
+        self.register_buffer("state_std", torch.from_numpy(std), persistent=False)
+        dims = list(cfg.goal_dims) or list(range(spec.obs_dim))
+        if any(d < 0 or d >= spec.obs_dim for d in dims):
+            raise SeqrlError(f"--goal-dims {cfg.goal_dims} out of range for obs_dim {spec.obs_dim}")
+        self.register_buffer("goal_index", torch.tensor(dims, dtype=torch.long), persistent=False)
+        cond_dim = {"reward": 1, "goal": len(dims), "none": 0}[cfg.conditioning]
+        layers: list[nn.Module] = []
+        width = spec.obs_dim + cond_dim
+        for _ in range(cfg.n_layers):
+            layers += [nn.Linear(width, cfg.hidden_dim), nn.ReLU(), nn.Dropout(cfg.dropout)]
+            width = cfg.hidden_dim
+        self.trunk = nn.Sequential(*layers)
+        out_dim = spec.num_actions if spec.discrete else spec.act_dim
+        self.head = nn.Linear(width, out_dim)
+        if not spec.discrete:
+            self.log_std = nn.Parameter(torch.zeros(spec.act_dim))
+            self.units = UnitActions(spec)
+
+    def condition(self, outcome: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
+        """Raw outcome -> network input: [B] average reward-to-go, or [B, obs_dim] goal observation."""
+        if self.cfg.conditioning == "reward":
+            return (outcome / self.spec.reward_scale).unsqueeze(-1).float()
+        if self.cfg.conditioning == "goal":
+            g = outcome[:, self.goal_index] if outcome.shape[-1] == self.spec.obs_dim else outcome
+            return (g - self.state_mean[self.goal_index]) / self.state_std[self.goal_index]
+        return None
+
+    def logits(self, observations: torch.Tensor, outcome: Optional[torch.Tensor]) -> torch.Tensor:
+        """observations [B, obs_dim] raw; outcome as in `condition` -> mean unit action [B, act_dim] or logits."""
+        x = (observations - self.state_mean) / self.state_std
+        c = self.condition(outcome)
+        if c is not None:
+            x = torch.cat([x, c], dim=-1)
+        out = self.head(self.trunk(x))
+        return out if self.spec.discrete else torch.tanh(out)
+
+    def outcome_of(self, batch: Batch) -> Optional[torch.Tensor]:
+        if self.cfg.conditioning == "reward":
+            return average_reward_to_go(batch.returns_to_go[:, -1], batch.timesteps[:, -1], self.spec.longest_episode)
+        if self.cfg.conditioning == "goal":
+            if batch.goals is None:
+                raise SeqrlError("RvS-G needs hindsight goals in the batch")
+            return batch.goals
+        return None
+
+    def forward(self, batch: Batch) -> HeadOutput:
+        out = self.logits(batch.observations[:, -1], self.outcome_of(batch))
+        if self.spec.discrete:
+            loss = F.cross_entropy(out.float(), batch.actions[:, -1])
+            return HeadOutput(loss=loss, metrics={"action_loss": loss.detach()})
+        target = self.units.to_unit(batch.actions[:, -1])
+        log_std = self.log_std.clamp(-5.0, 2.0)
+        nll = (0.5 * ((target - out.float()) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)).sum(-1)
+        mse = F.mse_loss(out.float().detach(), target)
+        return HeadOutput(loss=nll.mean(), metrics={"nll": nll.mean().detach(), "action_mse": mse})
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor, outcome: Optional[torch.Tensor]) -> torch.Tensor:
+        """Deterministic action: the Gaussian mean in env units [B, act_dim], or the argmax [B]."""
+        out = self.logits(observations, outcome)
+        return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
+
+
+class RvSPolicy:
+    """Rollout state of an RvS/BC policy over env slots.
+
+    RvS-R: the remaining target drops by each reward received and w = remaining / (H - t); with
+    hold_target the paper's constant form w = target / H is used instead. RvS-G: a fixed goal.
+    """
+
+    def __init__(self, model: RvSModel, num_envs: int, hold_target: bool = False, goal: Optional[list[float]] = None):
+        self.model = model.eval()
+        self.hold_target = hold_target
+        self.remaining = np.zeros(num_envs)
+        self.initial = np.zeros(num_envs)
+        self.t = np.zeros(num_envs, dtype=np.int64)
+        self.goal = None
+        if model.cfg.conditioning == "goal":
+            if goal is None:
+                raise SeqrlError("an rvs-g model needs a goal: pass --goal with one value per goal dimension")
+            if len(goal) not in (len(model.goal_index), model.spec.obs_dim):
+                raise SeqrlError(f"--goal has {len(goal)} values; this model's goals have {len(model.goal_index)}")
+            self.goal = torch.tensor(goal, dtype=torch.float32)
+
+    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
+        self.remaining[slots] = targets
+        self.initial[slots] = targets
+        self.t[slots] = 0
+
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        first = self.t[slots] == 0
+        self.remaining[slots] = np.where(first, self.remaining[slots], self.remaining[slots] - last_reward)
+        horizon = self.model.spec.longest_episode
+        outcome = None
+        if self.model.cfg.conditioning == "reward":
+            if self.hold_target:
+                w = self.initial[slots] / horizon
+            else:
+                w = average_reward_to_go(self.remaining[slots], self.t[slots], horizon)
+            outcome = torch.as_tensor(w, dtype=torch.float32)
+        elif self.goal is not None:
+            outcome = self.goal.expand(len(slots), -1)
+        self.t[slots] += 1
+        return self.model.act(torch.as_tensor(obs, dtype=torch.float32), outcome).numpy()

@@ -1,0 +1,102 @@
+"""One tester over every registered head: trains through fit(), loss falls, save/load gives the same actions."""
+
+import numpy as np
+import pytest
+import torch
+
+from seqrl.config import TrainConfig
+from seqrl.data.targets import average_reward_to_go, hindsight_goal_indices, top_percent_episodes
+from seqrl.data.windows import FlatEpisodes, WindowSampler
+from seqrl.heads import HEADS, algo_of, make_policy, model_config
+from seqrl.hub import from_pretrained
+from seqrl.models.rvs import RvSPolicy
+from seqrl.training import fit, make_spec
+
+SMALL = {"dt": dict(embed_dim=16, n_layer=1, context_len=4), "rvs-r": dict(hidden_dim=32),
+         "rvs-g": dict(hidden_dim=32, goal_dims=[0, 2]), "bc": dict(hidden_dim=32)}
+
+
+@pytest.mark.parametrize("algo", sorted(HEADS))
+def test_every_head_trains_saves_and_loads(algo, synthetic, tmp_path):
+    assert set(SMALL) == set(HEADS), "add the new head to SMALL"
+    cfg = TrainConfig(dataset="synthetic", out=str(tmp_path / algo), algo=algo, steps=40, batch_size=32,
+                      warmup_steps=0, lr=3e-3, log_every=10, checkpoint_every=40, weight_decay=0.0)
+    fit(cfg, model_config(algo, **SMALL[algo]), synthetic)
+    losses = [line for line in (tmp_path / algo / "metrics.jsonl").read_text().splitlines()]
+    first, last = (float(__import__("json").loads(x)["loss"]) for x in (losses[0], losses[-1]))
+    assert last < first, f"{algo}: loss {first} -> {last}"
+    model = from_pretrained(str(tmp_path / algo))
+    assert algo_of(model) == algo
+    again = from_pretrained(str(tmp_path / algo))
+    opts = {"goal": [0.5, -0.5]} if algo == "rvs-g" else {}
+    p1, p2 = make_policy(model, 3, **opts), make_policy(again, 3, **opts)
+    slots = np.arange(3)
+    p1.reset(np.array([5.0, 1.0, -2.0]), slots)
+    p2.reset(np.array([5.0, 1.0, -2.0]), slots)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        obs, r = rng.normal(size=(3, 3)).astype(np.float32), rng.normal(size=3)
+        a1, a2 = p1.act(obs, r, slots), p2.act(obs, r, slots)
+        np.testing.assert_array_equal(a1, a2)
+        assert a1.shape == (3, 2) and np.abs(a1).max() <= 1.0
+
+
+def test_average_reward_to_go_hand_computed():
+    rtg = np.array([100.0, 60.0, 30.0, 5.0])
+    t = np.array([0, 1, 8, 12])
+    np.testing.assert_allclose(average_reward_to_go(rtg, t, horizon=10), [10.0, 60.0 / 9, 15.0, 5.0])
+    torch.testing.assert_close(average_reward_to_go(torch.tensor(rtg), torch.tensor(t), 10),
+                               torch.tensor([10.0, 60.0 / 9, 15.0, 5.0], dtype=torch.float64))
+
+
+def test_rvs_policy_decrements_or_holds_the_target(synthetic):
+    spec = make_spec(synthetic, "t")  # longest episode: 12 steps = H
+    from seqrl.models.rvs import RvSModel
+
+    model = RvSModel(model_config("rvs-r", hidden_dim=8), spec)
+    seen = []
+    model.act = lambda obs, outcome: (seen.append(outcome.clone()), torch.zeros(len(obs), 2))[1]
+    for hold, expected in [(False, [24 / 12, 20 / 11, 17 / 10]), (True, [24 / 12] * 3)]:
+        seen.clear()
+        p = RvSPolicy(model, 1, hold_target=hold)
+        p.reset(np.array([24.0]), np.array([0]))
+        for r in (99.0, 4.0, 3.0):  # the first reward is the episode start's and ignored
+            p.act(np.zeros((1, 3), np.float32), np.array([r]), np.array([0]))
+        np.testing.assert_allclose([float(x) for x in seen], expected, rtol=1e-6)
+
+
+def test_hindsight_goals_never_look_into_the_past(synthetic):
+    idx = np.array([0, 3, 4, 5, 20])
+    end = np.array([5, 5, 5, 14, 21])
+    for u in (np.zeros(5), np.full(5, 0.999999), np.array([0.5, 0.5, 0.5, 0.5, 0.5])):
+        g = hindsight_goal_indices(idx, end, u)
+        assert (g >= idx).all() and (g < end).all()
+    np.testing.assert_array_equal(hindsight_goal_indices(idx, end, np.full(5, 0.5)), [2, 4, 4, 9, 20])
+    flat = FlatEpisodes(synthetic)
+    s = WindowSampler(flat, 1, 4096, seed=0, hindsight_goals=True)
+    b = s.sample()
+    # each goal is an observation from the same episode at or after the sampled step
+    goal_idx = (b.goals[:, None, :] == flat.observations[None]).all(-1).int().argmax(-1)
+    last = (b.observations[:, -1][:, None, :] == flat.observations[None]).all(-1).int().argmax(-1)
+    assert (goal_idx >= last).all() and (goal_idx < flat.episode_end[last]).all()
+
+
+def test_top_percent_episodes():
+    returns = np.array([5.0, 1.0, 9.0, 3.0, 7.0, 0.0, 2.0, 8.0, 4.0, 6.0])
+    assert top_percent_episodes(returns, 10).tolist() == [2]
+    assert top_percent_episodes(returns, 25).tolist() == [2, 4, 7]
+    assert top_percent_episodes(returns, 100).tolist() == list(range(10))
+    assert top_percent_episodes(returns, 1).tolist() == [2]
+
+
+def test_filtered_bc_samples_only_top_episodes(synthetic, tmp_path):
+    from seqrl.training import top_percent_weights
+
+    w = top_percent_weights(synthetic, 20)  # 1 of 5 episodes
+    best = int(np.argmax(synthetic.returns))
+    flat = FlatEpisodes(synthetic)
+    sampler = WindowSampler(flat, 1, 500, seed=0, weights=w)
+    b = sampler.sample()
+    start, end = flat.starts[best], flat.ends[best]
+    rows = (b.observations[:, -1][:, None, :] == flat.observations[None]).all(-1).int().argmax(-1)
+    assert ((rows >= start) & (rows < end)).all()
