@@ -27,8 +27,7 @@ def cmd_train(argv: Sequence[str], prog: str) -> int:
     known, _ = pre.parse_known_args(argv)
     head = get_head(known.algo)
     parser = OneLineParser(prog=prog, description=f"Train a seqrl head offline ({', '.join(HEADS)}).")
-    add_dataclass_args(parser, TrainConfig)
-    parser.set_defaults(**{f"_default_{k}": v for k, v in head.train_defaults.items()})
+    add_dataclass_args(parser, TrainConfig, defaults=head.train_defaults)
     group = parser.add_argument_group(f"{known.algo} model options")
     add_dataclass_args(group, head.config_cls, exclude=tuple(head.settings))  # type: ignore[arg-type]
     ns = parser.parse_args(argv)

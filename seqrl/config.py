@@ -195,8 +195,9 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: tuple[str, ...] = (),
-                       exclude: tuple[str, ...] = ()) -> None:
-    """Add one --option per field of `cls` (fields in `positional` become positionals; `exclude` are skipped)."""
+                       exclude: tuple[str, ...] = (), defaults: Optional[dict[str, Any]] = None) -> None:
+    """Add one --option per field of `cls` (fields in `positional` become positionals; `exclude` are skipped;
+    `defaults` override the dataclass defaults)."""
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -204,7 +205,9 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: t
             continue
         tp = hints[f.name]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        kwargs: dict[str, Any] = {"help": docs.get(f.name, ""), "dest": f.name}
+        default = (defaults or {}).get(f.name, default)
+        shown = "" if default in (None, "", [], ()) else f" (default: {default})"
+        kwargs: dict[str, Any] = {"help": docs.get(f.name, "") + shown, "dest": f.name}
         origin = typing.get_origin(tp)
         args = typing.get_args(tp)
         if origin is typing.Union and type(None) in args:  # Optional[X]

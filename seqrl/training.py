@@ -53,7 +53,10 @@ def make_spec(data: Episodes, source: str, max_ep_len: Optional[int] = None) -> 
         else:  # no env known: the data's own range
             low, high = act.min(0).tolist(), act.max(0).tolist()
     longest = int(data.lengths.max())
-    return DataSpec(
+    goals = np.concatenate([e["achieved_goal"] for e in data.episodes]).astype(np.float64) if data.has_goals else None
+    goal_fields = {} if goals is None else {"goal_dim": goals.shape[1], "goal_mean": goals.mean(0).tolist(),
+                                            "goal_std": np.maximum(goals.std(0), 1e-6).tolist()}
+    return DataSpec(**goal_fields,
         obs_dim=obs.shape[1], act_dim=act_dim, discrete=discrete, num_actions=n, action_low=low, action_high=high,
         state_mean=obs.mean(0).tolist(), state_std=np.maximum(obs.std(0), 1e-6).tolist(),
         max_ep_len=max(max_ep_len or md.get("max_episode_steps") or 0, longest), longest_episode=longest,

@@ -12,7 +12,7 @@ import numpy as np
 
 from seqrl.data.episodes import Episodes
 from seqrl.data.importers import complete_metadata
-from seqrl.envs import env_max_steps, make_env, space_to_json
+from seqrl.envs import env_max_steps, is_goal_env, make_env, observation_space, space_to_json
 from seqrl.errors import SeqrlError
 from seqrl.evaluation.rollout import rollout
 
@@ -42,7 +42,62 @@ def reacher_expert(obs: np.ndarray, gain: float = 1.0) -> np.ndarray:
     return np.clip(torque, -1.0, 1.0).astype(np.float32)
 
 
-EXPERTS: dict[str, Callable[..., np.ndarray]] = {"Reacher-v5": reacher_expert, "Reacher-v4": reacher_expert}
+class PointMazeExpert:
+    """PointMaze: breadth-first search over the maze grid to the goal's cell, then a PD controller toward
+    the centre of the next cell on the path (toward the goal itself in the goal's cell).
+
+    obs [M, 4]: x, y, vx, vy; goal [M, 2]. `gain` scales the proportional gain.
+    """
+
+    def __init__(self, env: Any):
+        self.maze = env.unwrapped.maze
+        self.grid = np.asarray(self.maze.maze_map)
+
+    def _next_cell(self, start: tuple[int, int], goal: tuple[int, int]) -> tuple[int, int]:
+        if start == goal:
+            return goal
+        prev = {start: start}
+        frontier = [start]
+        while frontier and goal not in prev:
+            nxt = []
+            for r, c in frontier:
+                for dr, dc in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                    cell = (r + dr, c + dc)
+                    if cell not in prev and 0 <= cell[0] < self.grid.shape[0] and 0 <= cell[1] < self.grid.shape[1] \
+                            and self.grid[cell] != 1:
+                        prev[cell] = (r, c)
+                        nxt.append(cell)
+            frontier = nxt
+        if goal not in prev:
+            return goal
+        cell = goal
+        while prev[cell] != start:
+            cell = prev[cell]
+        return cell
+
+    def __call__(self, obs: np.ndarray, goal: Optional[np.ndarray] = None, gain: float = 1.0) -> np.ndarray:
+        if goal is None:
+            raise SeqrlError("the PointMaze expert needs the env's desired goal")
+        actions = np.zeros((len(obs), 2), np.float32)
+        for i, (o, g) in enumerate(zip(obs, goal)):
+            pos, vel = o[:2], o[2:4]
+            here = tuple(int(v) for v in self.maze.cell_xy_to_rowcol(pos))
+            there = tuple(int(v) for v in self.maze.cell_xy_to_rowcol(g))
+            cell = self._next_cell(here, there)
+            waypoint = g if cell == there else np.asarray(self.maze.cell_rowcol_to_xy(np.array(cell)))
+            actions[i] = np.clip(gain * 10.0 * (waypoint - pos) - 1.0 * vel, -1.0, 1.0)
+        return actions
+
+
+def reacher_factory(env: Any) -> Callable[..., np.ndarray]:
+    return lambda obs, goal=None, gain=1.0: reacher_expert(obs, gain)
+
+
+# env id -> factory(env) -> controller(obs [M, obs_dim], goal [M, goal_dim] or None, gain) -> actions [M, act_dim]
+EXPERTS: dict[str, Callable[[Any], Callable[..., np.ndarray]]] = {
+    "Reacher-v5": reacher_factory, "Reacher-v4": reacher_factory,
+    **{f"PointMaze_{m}-v3": PointMazeExpert for m in ("UMaze", "Open", "Medium", "Large")},
+}
 
 
 class RandomPolicy:
@@ -55,7 +110,8 @@ class RandomPolicy:
     def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
         pass
 
-    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
+            goal: Optional[np.ndarray] = None) -> np.ndarray:
         return np.stack([self.space.sample() for _ in slots])
 
 
@@ -71,8 +127,9 @@ class ScriptedPolicy:
     def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
         pass
 
-    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
-        a = self.controller(obs, gain=self.gain)
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
+            goal: Optional[np.ndarray] = None) -> np.ndarray:
+        a = self.controller(obs, goal=goal, gain=self.gain)
         if self.noise > 0:
             a = a + self.rng.normal(0.0, self.noise, size=a.shape)
         return np.clip(a, self.low, self.high).astype(np.float32)
@@ -95,7 +152,7 @@ def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int, num_envs:
             raise SeqrlError(f"--policy expert:NOISE_STD must be >= 0, got {noise}")
         if expert_gain <= 0:
             raise SeqrlError(f"--expert-gain must be > 0, got {expert_gain}")
-        return ScriptedPolicy(EXPERTS[env_id], env.action_space, noise, seed, expert_gain), 0.0
+        return ScriptedPolicy(EXPERTS[env_id](env), env.action_space, noise, seed, expert_gain), 0.0
     if kind == "model" and arg:
         from seqrl.heads import make_policy
         from seqrl.hub import from_pretrained
@@ -119,12 +176,14 @@ def collect(env_id: str, policy_spec: str, episodes: int, out: Optional[str] = N
     res = rollout(policy, env_id, episodes, target=cmd_target, num_envs=num_envs, seed=seed, env_kwargs=env_kwargs,
                   max_episode_steps=max_episode_steps, record=True)
     md = complete_metadata({"env_id": env_id, "env_kwargs": dict(env_kwargs or {}),
-                            "observation_space": space_to_json(env.observation_space),
+                            "observation_space": space_to_json(observation_space(env)),
                             "action_space": space_to_json(env.action_space),
                             "max_episode_steps": max_episode_steps or env_max_steps(env),
                             "source": f"seqrl collect --policy {policy_spec} --seed {seed}"
                             + (f" --expert-gain {expert_gain:g}" if expert_gain != 1.0 else ""),
                             "format": "seqrl"}, None)
+    if is_goal_env(env):
+        md["goal_space"] = space_to_json(env.observation_space["desired_goal"])
     env.close()
     data = Episodes(res.episodes or [], md)
     data.save(out_path)

@@ -6,6 +6,8 @@ One row per episode:
     rewards       [T] float32 (raw)
     terminations  [T] bool  (the MDP ended: no bootstrapping past it)
     truncations   [T] bool  (a time limit cut the episode)
+and, for goal-conditioned envs (dict observations as gymnasium-robotics uses them):
+    achieved_goal [T, goal_dim] float32, desired_goal [T, goal_dim] float32
 plus `metadata.json`: env id and kwargs, observation/action spaces, reference returns, source.
 """
 
@@ -24,6 +26,7 @@ import numpy as np
 from seqrl.errors import SeqrlError
 
 FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
+GOAL_FIELDS = ("achieved_goal", "desired_goal")  # optional, both or neither
 METADATA_FILE = "metadata.json"
 
 
@@ -46,6 +49,10 @@ class Episodes:
     def lengths(self) -> np.ndarray:
         """Number of steps of each episode.  [E]"""
         return np.array([len(e["rewards"]) for e in self.episodes], dtype=np.int64)
+
+    @property
+    def has_goals(self) -> bool:
+        return len(self.episodes) > 0 and all(k in self.episodes[0] for k in GOAL_FIELDS)
 
     @property
     def discrete(self) -> bool:
@@ -72,7 +79,10 @@ class Episodes:
             "terminations": datasets.Sequence(datasets.Value("bool")),
             "truncations": datasets.Sequence(datasets.Value("bool")),
         })
-        columns = {k: [e[k] for e in self.episodes] for k in FIELDS}
+        names = FIELDS + (GOAL_FIELDS if self.has_goals else ())
+        for k in GOAL_FIELDS if self.has_goals else ():
+            features[k] = datasets.Array2D(shape=(None, self.episodes[0][k].shape[1]), dtype="float32")
+        columns = {k: [e[k] for e in self.episodes] for k in names}
         ds = datasets.Dataset.from_dict(columns, features=features)
         datasets.disable_progress_bars()
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -95,11 +105,13 @@ class Episodes:
         if not (path / METADATA_FILE).is_file():
             raise SeqrlError(f"{path} is not a seqrl dataset (no {METADATA_FILE})")
         ds = datasets.load_from_disk(str(path / "episodes")).with_format("numpy")
-        cols = {k: ds[k] for k in FIELDS}
-        dtypes = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool}
+        names = FIELDS + tuple(k for k in GOAL_FIELDS if k in ds.column_names)
+        cols = {k: ds[k] for k in names}
+        dtypes = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool,
+                  "achieved_goal": np.float32, "desired_goal": np.float32}
         episodes = []
         for i in range(len(ds)):
-            ep = {k: np.asarray(cols[k][i], dtype=dtypes.get(k)) for k in FIELDS}
+            ep = {k: np.asarray(cols[k][i], dtype=dtypes.get(k)) for k in names}
             if ep["actions"].dtype.kind == "f":
                 ep["actions"] = ep["actions"].astype(np.float32)
             episodes.append(ep)
@@ -167,10 +179,14 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
         n = len(ep["rewards"])
         if n == 0:
             raise SeqrlError(f"episode {i}: empty episode (0 steps)")
-        for k in FIELDS:
+        goal_keys = tuple(k for k in GOAL_FIELDS if k in ep)
+        if goal_keys and len(goal_keys) != len(GOAL_FIELDS) or bool(goal_keys) != data.has_goals:
+            raise SeqrlError(f"episode {i}: fields 'achieved_goal' and 'desired_goal' must be given together "
+                             "and in every episode")
+        for k in FIELDS + goal_keys:
             if len(ep[k]) != n:
                 raise SeqrlError(f"episode {i}: field '{k}' has {len(ep[k])} steps but 'rewards' has {n}")
-        for k in ("observations", "actions", "rewards"):
+        for k in ("observations", "actions", "rewards") + goal_keys:
             a = np.asarray(ep[k])
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 bad = int(np.argwhere(~np.isfinite(a))[0][0])

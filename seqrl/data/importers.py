@@ -156,6 +156,7 @@ def load_hub_dataset(spec: str, env_id: Optional[str] = None) -> Episodes:
 
 def load_minari(dataset_id: str, env_id: Optional[str] = None) -> Episodes:
     """A local Minari dataset (observations carry T+1 entries there; the final one is dropped)."""
+    import gymnasium as gym
     import minari
 
     try:
@@ -163,15 +164,21 @@ def load_minari(dataset_id: str, env_id: Optional[str] = None) -> Episodes:
     except Exception as e:  # minari raises FileNotFoundError, ValueError, ...
         raise SeqrlError(f"cannot load Minari dataset {dataset_id!r}: {e}") from None
     episodes = []
-    for i, ep in enumerate(ds.iterate_episodes()):
-        obs = ep.observations
-        if isinstance(obs, dict):
-            raise SeqrlError(f"Minari dataset {dataset_id!r}: dict observations are not supported by this importer yet")
+    space = ds.spec.observation_space
+    goal_env = isinstance(space, gym.spaces.Dict)
+    if goal_env and not {"observation", "achieved_goal", "desired_goal"} <= set(space.spaces):
+        raise SeqrlError(f"Minari dataset {dataset_id!r}: dict observations need the keys observation, "
+                         f"achieved_goal and desired_goal; got {', '.join(space.spaces)}")
+    for ep in ds.iterate_episodes():
         t = len(ep.rewards)
-        episodes.append({"observations": np.asarray(obs[:t], np.float32), "actions": np.asarray(ep.actions),
-                         "rewards": np.asarray(ep.rewards, np.float32),
-                         "terminations": np.asarray(ep.terminations, bool),
-                         "truncations": np.asarray(ep.truncations, bool)})
+        obs = ep.observations
+        record = {"observations": np.asarray((obs["observation"] if goal_env else obs)[:t], np.float32),
+                  "actions": np.asarray(ep.actions), "rewards": np.asarray(ep.rewards, np.float32),
+                  "terminations": np.asarray(ep.terminations, bool), "truncations": np.asarray(ep.truncations, bool)}
+        if goal_env:
+            record["achieved_goal"] = np.asarray(obs["achieved_goal"][:t], np.float32)
+            record["desired_goal"] = np.asarray(obs["desired_goal"][:t], np.float32)
+        episodes.append(record)
     md: dict[str, Any] = {"source": dataset_id, "format": "minari"}
     spec_env = ds.spec.env_spec
     if spec_env is not None:
@@ -179,7 +186,9 @@ def load_minari(dataset_id: str, env_id: Optional[str] = None) -> Episodes:
         md["env_kwargs"] = dict(spec_env.kwargs or {})
         md["max_episode_steps"] = spec_env.max_episode_steps
     from seqrl.envs import space_to_json
-    md["observation_space"] = space_to_json(ds.spec.observation_space)
+    md["observation_space"] = space_to_json(space["observation"] if goal_env else space)
+    if goal_env:
+        md["goal_space"] = space_to_json(space["desired_goal"])
     md["action_space"] = space_to_json(ds.spec.action_space)
     storage_md = ds.storage.metadata
     if storage_md.get("ref_min_score") is not None:

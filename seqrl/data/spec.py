@@ -35,6 +35,12 @@ class DataSpec:
     """Per-dimension standard deviation of observations (floored at 1e-6)."""
     max_ep_len: int = 1000
     """Longest episode the timestep embedding covers (env time limit, or the longest in the data)."""
+    goal_dim: int = 0
+    """Length of the env's goal vector (goal-conditioned data with achieved_goal/desired_goal; 0 otherwise)."""
+    goal_mean: list[float] = field(default_factory=list)
+    """Per-dimension mean of achieved goals."""
+    goal_std: list[float] = field(default_factory=list)
+    """Per-dimension standard deviation of achieved goals (floored at 1e-6)."""
     longest_episode: int = 1000
     """Steps of the longest episode in the data (RvS-R's horizon H)."""
     reward_scale: float = 1.0

@@ -29,7 +29,8 @@ class Batch:
     timesteps: torch.Tensor  # [B, K] int64, step index within the episode
     terminations: torch.Tensor  # [B, K] bool
     attention_mask: torch.Tensor  # [B, K] int64, 1 = valid
-    goals: Optional[torch.Tensor] = None  # [B, obs_dim] raw observation of a hindsight goal step (RvS-G), or None
+    goals: Optional[torch.Tensor] = None  # [B, goal_dim] hindsight goal (RvS-G): a future step's achieved goal, or
+    #                                      its whole observation where the data has no goals; None otherwise
 
     def to(self, device: torch.device | str) -> "Batch":
         return Batch(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
@@ -56,6 +57,9 @@ class FlatEpisodes:
         self.episode_start = torch.from_numpy(self.starts[episode_of])  # [N] flat index of the step's episode start
         self.episode_end = torch.from_numpy(self.ends[episode_of])  # [N] exclusive end of the step's episode
         self.timesteps = torch.arange(len(rewards)) - self.episode_start  # [N]
+        # what a hindsight goal is made of: the achieved goal where the env has one, else the observation
+        self.goal_source = torch.from_numpy(cat("achieved_goal").astype(np.float32)) if data.has_goals \
+            else self.observations  # [N, goal_dim]
 
     def __len__(self) -> int:
         return len(self.rewards)
@@ -104,7 +108,7 @@ class WindowSampler:
         if self.hindsight_goals:
             u = torch.rand(self.batch_size, generator=self.generator, dtype=torch.float64)
             goal = hindsight_goal_indices(last.numpy(), self.flat.episode_end[last].numpy(), u.numpy())
-            batch.goals = self.flat.observations[torch.from_numpy(goal)]
+            batch.goals = self.flat.goal_source[torch.from_numpy(goal)]
         return batch
 
     def state_dict(self) -> dict[str, torch.Tensor]:

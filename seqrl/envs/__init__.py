@@ -18,12 +18,38 @@ def make_env(env_id: str, env_kwargs: Optional[dict[str, Any]] = None, max_episo
         kwargs["max_episode_steps"] = max_episode_steps
     if render_mode is not None:
         kwargs["render_mode"] = render_mode
+    if env_id.split("-")[0].split("_")[0] in ROBOTICS_PREFIXES:
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
     try:
         return gym.make(env_id, **kwargs)
     except gym.error.Error as e:
         raise SeqrlError(f"cannot make env {env_id!r}: {e}") from None
     except TypeError as e:
         raise SeqrlError(f"bad --env-kwargs for {env_id!r}: {e}") from None
+
+
+ROBOTICS_PREFIXES = {"PointMaze", "AntMaze", "FetchReach", "FetchPush", "FetchSlide", "FetchPickAndPlace"}
+
+
+def is_goal_env(env: gym.Env) -> bool:
+    """Dict observations in gymnasium-robotics' layout: observation, achieved_goal, desired_goal."""
+    space = env.observation_space
+    return isinstance(space, gym.spaces.Dict) and {"observation", "achieved_goal", "desired_goal"} <= set(space.spaces)
+
+
+def observation_space(env: gym.Env) -> gym.Space:
+    """The space of the vector a policy sees (the 'observation' part of a goal env)."""
+    return env.observation_space["observation"] if is_goal_env(env) else env.observation_space
+
+
+def split_observation(obs: Any) -> tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray]]:
+    """(observation, achieved_goal, desired_goal) of a goal env's dict observation; goals None otherwise."""
+    if isinstance(obs, dict):
+        return (np.asarray(obs["observation"], np.float32), np.asarray(obs["achieved_goal"], np.float32),
+                np.asarray(obs["desired_goal"], np.float32))
+    return np.asarray(obs, np.float32), None, None
 
 
 def space_to_json(space: gym.Space) -> dict[str, Any]:

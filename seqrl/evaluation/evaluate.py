@@ -30,6 +30,7 @@ def evaluate(model: torch.nn.Module, env_id: str, targets: list[float], episodes
             "normalized_score": normalized_score(mean, spec.ref_min_return, spec.ref_max_return),
             "episodes": episodes, "env_id": env_id, "seed": seed,
             "env_steps_per_s": float(sum(res.lengths) / res.total_seconds),
+            "success_rate": None if res.successes is None else float(np.mean(res.successes)),
         })
         if video_dir is not None:
             write_video(res.frames, Path(video_dir) / f"target-{target:g}.mp4")
@@ -55,10 +56,13 @@ def write_video(frames: list, path: Path, fps: int = 30) -> None:
 
 def format_table(results: list[dict[str, Any]]) -> str:
     """The table `seqrl eval` prints."""
-    rows = [("target", "mean return", "std", "normalized", "episodes", "env steps/s")]
+    success = any(r.get("success_rate") is not None for r in results)
+    rows = [("target", "mean return", "std", "normalized", *(("success",) if success else ()), "episodes",
+             "env steps/s")]
     for r in results:
         ns = "-" if r["normalized_score"] is None else f"{r['normalized_score']:.1f}"
-        rows.append((f"{r['target_return']:g}", f"{r['mean_return']:.1f}", f"{r['std_return']:.1f}", ns,
+        sr = (f"{100 * r['success_rate']:.0f}%",) if success else ()
+        rows.append((f"{r['target_return']:g}", f"{r['mean_return']:.1f}", f"{r['std_return']:.1f}", ns, *sr,
                      str(r["episodes"]), f"{r['env_steps_per_s']:.0f}"))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in rows)

@@ -5,7 +5,7 @@ Policies are batched over env slots: the rollout passes the indices of the slots
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Optional, Protocol
 
 import numpy as np
 
@@ -14,6 +14,7 @@ class Policy(Protocol):
     def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
         """Begin new episodes in env `slots` ([M] int) commanded to reach `targets` ([M] raw return)."""
 
-    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
+            goal: Optional[np.ndarray] = None) -> np.ndarray:
         """obs [M, obs_dim] and the reward of each slot's previous step ([M]; ignored at an episode's
-        first step) -> actions [M, act_dim] (or [M] ints)."""
+        first step) -> actions [M, act_dim] (or [M] ints). Goal envs also pass their desired goals [M, goal_dim]."""

@@ -12,7 +12,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from seqrl.envs import make_env
+from seqrl.envs import make_env, split_observation
 from seqrl.evaluation.policy import Policy
 
 
@@ -22,6 +22,7 @@ class RolloutResult:
     lengths: list[int]
     episodes: Optional[list[dict[str, np.ndarray]]] = None  # recorded transitions (record=True)
     frames: list[np.ndarray] = field(default_factory=list)  # RGB frames of episode 0 (render=True)
+    successes: Optional[list[bool]] = None  # per episode, where the env reports info["success"]
     env_step_seconds: float = 0.0  # wall time inside env.step / env.reset
     total_seconds: float = 0.0
 
@@ -42,7 +43,8 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
     traj: list[Optional[dict[str, list]]] = [None] * episodes
     frames: list[np.ndarray] = []
     episode_of = np.full(num_envs, -1)  # episode index each slot is running (-1: idle)
-    obs = [None] * num_envs
+    obs: list = [None] * num_envs  # (observation, achieved_goal, desired_goal) per slot
+    success: Optional[np.ndarray] = None
     last_reward = np.zeros(num_envs)
     next_episode = 0
 
@@ -54,11 +56,11 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
                 continue
             episode_of[slot] = next_episode
             t0 = time.perf_counter()
-            obs[slot], _ = envs[slot].reset(seed=seed + next_episode)
+            raw, _ = envs[slot].reset(seed=seed + next_episode)
+            obs[slot] = split_observation(raw)
             env_time += time.perf_counter() - t0
             if record:
-                traj[next_episode] = {k: [] for k in ("observations", "actions", "rewards", "terminations",
-                                                       "truncations")}
+                traj[next_episode] = {k: [] for k in RECORDED}
             if render and next_episode == 0:
                 frames.append(_render(envs[slot]))
             next_episode += 1
@@ -70,25 +72,32 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
     start(list(range(num_envs)))
     while (episode_of >= 0).any():
         slots = np.flatnonzero(episode_of >= 0)
-        actions = policy.act(np.stack([obs[s] for s in slots]).astype(np.float32), last_reward[slots], slots)
+        goals = np.stack([obs[s][2] for s in slots]) if obs[slots[0]][2] is not None else None
+        actions = policy.act(np.stack([obs[s][0] for s in slots]), last_reward[slots], slots, goal=goals)
         finished = []
         for j, slot in enumerate(slots):
             ep = episode_of[slot]
             t0 = time.perf_counter()
-            next_obs, reward, terminated, truncated, _ = envs[slot].step(actions[j])
+            next_obs, reward, terminated, truncated, info = envs[slot].step(actions[j])
             env_time += time.perf_counter() - t0
             returns[ep] += reward
             lengths[ep] += 1
+            if "success" in info:
+                success = np.zeros(episodes, bool) if success is None else success
+                success[ep] |= bool(info["success"])
             if record:
                 rec = traj[ep]
-                rec["observations"].append(np.asarray(obs[slot], np.float32))
+                rec["observations"].append(obs[slot][0])
                 rec["actions"].append(actions[j])
                 rec["rewards"].append(reward)
                 rec["terminations"].append(terminated)
                 rec["truncations"].append(truncated and not terminated)
+                if obs[slot][2] is not None:
+                    rec["achieved_goal"].append(obs[slot][1])
+                    rec["desired_goal"].append(obs[slot][2])
             if render and ep == 0:
                 frames.append(_render(envs[slot]))
-            obs[slot] = next_obs
+            obs[slot] = split_observation(next_obs)
             last_reward[slot] = reward
             if terminated or truncated:
                 finished.append(int(slot))
@@ -98,11 +107,14 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
         env.close()
     recorded = None
     if record:
-        recorded = [{"observations": np.stack(t["observations"]), "actions": np.stack(t["actions"]),
-                     "rewards": np.asarray(t["rewards"], np.float32), "terminations": np.asarray(t["terminations"]),
-                     "truncations": np.asarray(t["truncations"])} for t in traj]
-    return RolloutResult(returns.tolist(), lengths.tolist(), recorded, frames, env_time,
-                         time.perf_counter() - t_start)
+        recorded = [{k: (np.asarray(v, np.float32) if k == "rewards" else np.asarray(v) if k in (
+            "terminations", "truncations") else np.stack(v)) for k, v in t.items() if v} for t in traj]
+    return RolloutResult(returns=returns.tolist(), lengths=lengths.tolist(), episodes=recorded, frames=frames,
+                         successes=None if success is None else success.tolist(), env_step_seconds=env_time,
+                         total_seconds=time.perf_counter() - t_start)
+
+
+RECORDED = ("observations", "actions", "rewards", "terminations", "truncations", "achieved_goal", "desired_goal")
 
 
 def _render(env: Any) -> Optional[np.ndarray]:

@@ -148,8 +148,10 @@ class DTPolicy:
         self.t[slots.numpy()] = 0
         self.target[slots] = torch.as_tensor(targets, dtype=torch.float64)
 
-    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
-        """obs: [M, obs_dim] current observations of `slots`; last_reward: [M] reward of the previous step."""
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
+            goal: Optional[np.ndarray] = None) -> np.ndarray:
+        """obs: [M, obs_dim] current observations of `slots`; last_reward: [M] reward of the previous step.
+        DT is return-conditioned: an env's goal is ignored."""
         s = torch.as_tensor(slots)
         first = torch.as_tensor(self.t[slots] == 0)
         self.target[s] = torch.where(first, self.target[s], self.target[s] - torch.as_tensor(last_reward, dtype=torch.float64))

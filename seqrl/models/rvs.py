@@ -54,10 +54,15 @@ class RvSModel(nn.Module):
         mean, std = spec.mean_std()
         self.register_buffer("state_mean", torch.from_numpy(mean), persistent=False)
         self.register_buffer("state_std", torch.from_numpy(std), persistent=False)
-        dims = list(cfg.goal_dims) or list(range(spec.obs_dim))
-        if any(d < 0 or d >= spec.obs_dim for d in dims):
-            raise SeqrlError(f"--goal-dims {cfg.goal_dims} out of range for obs_dim {spec.obs_dim}")
+        # goals: the env's goal vector where the data has one, else a slice of the observation
+        full = spec.goal_dim or spec.obs_dim
+        dims = list(cfg.goal_dims) or list(range(full))
+        if any(d < 0 or d >= full for d in dims):
+            raise SeqrlError(f"--goal-dims {cfg.goal_dims} out of range for a goal of {full} values")
         self.register_buffer("goal_index", torch.tensor(dims, dtype=torch.long), persistent=False)
+        gm, gs = (spec.goal_mean, spec.goal_std) if spec.goal_dim else (spec.state_mean, spec.state_std)
+        self.register_buffer("goal_mean", torch.tensor(gm, dtype=torch.float32)[self.goal_index], persistent=False)
+        self.register_buffer("goal_std", torch.tensor(gs, dtype=torch.float32)[self.goal_index], persistent=False)
         cond_dim = {"reward": 1, "goal": len(dims), "none": 0}[cfg.conditioning]
         layers: list[nn.Module] = []
         width = spec.obs_dim + cond_dim
@@ -72,12 +77,13 @@ class RvSModel(nn.Module):
             self.units = UnitActions(spec)
 
     def condition(self, outcome: Optional[torch.Tensor]) -> Optional[torch.Tensor]:
-        """Raw outcome -> network input: [B] average reward-to-go, or [B, obs_dim] goal observation."""
+        """Raw outcome -> network input: [B] average reward-to-go, or a goal [B, goal_dim] (the full goal
+        vector, or already the selected dimensions)."""
         if self.cfg.conditioning == "reward":
             return (outcome / self.spec.reward_scale).unsqueeze(-1).float()
         if self.cfg.conditioning == "goal":
-            g = outcome[:, self.goal_index] if outcome.shape[-1] == self.spec.obs_dim else outcome
-            return (g - self.state_mean[self.goal_index]) / self.state_std[self.goal_index]
+            g = outcome if outcome.shape[-1] == len(self.goal_index) else outcome[:, self.goal_index]
+            return (g - self.goal_mean) / self.goal_std
         return None
 
     def logits(self, observations: torch.Tensor, outcome: Optional[torch.Tensor]) -> torch.Tensor:
@@ -131,18 +137,18 @@ class RvSPolicy:
         self.t = np.zeros(num_envs, dtype=np.int64)
         self.goal = None
         if model.cfg.conditioning == "goal":
-            if goal is None:
-                raise SeqrlError("an rvs-g model needs a goal: pass --goal with one value per goal dimension")
-            if len(goal) not in (len(model.goal_index), model.spec.obs_dim):
+            if goal is not None and len(goal) not in (len(model.goal_index), model.spec.goal_dim or model.spec.obs_dim):
                 raise SeqrlError(f"--goal has {len(goal)} values; this model's goals have {len(model.goal_index)}")
-            self.goal = torch.tensor(goal, dtype=torch.float32)
+            self.goal = None if goal is None else torch.tensor(goal, dtype=torch.float32)
 
     def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
         self.remaining[slots] = targets
         self.initial[slots] = targets
         self.t[slots] = 0
 
-    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray) -> np.ndarray:
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
+            goal: Optional[np.ndarray] = None) -> np.ndarray:
+        """RvS-G takes --goal if given, else the env's desired goal."""
         first = self.t[slots] == 0
         self.remaining[slots] = np.where(first, self.remaining[slots], self.remaining[slots] - last_reward)
         horizon = self.model.spec.longest_episode
@@ -153,7 +159,13 @@ class RvSPolicy:
             else:
                 w = average_reward_to_go(self.remaining[slots], self.t[slots], horizon)
             outcome = torch.as_tensor(w, dtype=torch.float32)
-        elif self.goal is not None:
-            outcome = self.goal.expand(len(slots), -1)
+        elif self.model.cfg.conditioning == "goal":
+            if self.goal is not None:
+                outcome = self.goal.expand(len(slots), -1)
+            elif goal is not None:
+                outcome = torch.as_tensor(goal, dtype=torch.float32)
+            else:
+                raise SeqrlError("an rvs-g model needs a goal: this env has none, so pass --goal with one value "
+                                 "per goal dimension")
         self.t[slots] += 1
         return self.model.act(torch.as_tensor(obs, dtype=torch.float32), outcome).numpy()

@@ -1,0 +1,77 @@
+"""Shared bits of the bench scripts: the dataset, the HF peer model, timing, machine description, JSON."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import statistics
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "datasets"
+RESULTS = ROOT / "bench" / "results"
+
+
+def dataset_path(name: str) -> Path:
+    path = SHARED / f"{name}.hdf5"
+    if not path.is_file():
+        raise SystemExit(f"bench: {path} not found (the shared datasets sit beside the repo in ../shared)")
+    return path
+
+
+def machine() -> dict[str, Any]:
+    return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads()}
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def median_rate(fn: Callable[[], int], repeats: int) -> tuple[float, list[float]]:
+    """Run fn (returns units of work) `repeats` times; median units/s and all rates."""
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        n = fn()
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates), rates
+
+
+def gemm_gflops(n: int = 256, iters: int = 200) -> float:
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(10):
+        a @ b
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        a @ b
+    return 2 * n**3 * iters / (time.perf_counter() - t0) / 1e9
+
+
+def hf_decision_transformer(obs_dim: int, act_dim: int, max_ep_len: int = 1000, embed: int = 128, n_layer: int = 3,
+                            n_head: int = 1, dropout: float = 0.1):
+    """transformers.DecisionTransformerModel at the DT paper's gym settings (as the HF blog configures it)."""
+    from transformers import DecisionTransformerConfig, DecisionTransformerModel
+    from transformers.utils import logging
+
+    logging.set_verbosity_error()
+    cfg = DecisionTransformerConfig(state_dim=obs_dim, act_dim=act_dim, hidden_size=embed, max_ep_len=max_ep_len,
+                                    n_layer=n_layer, n_head=n_head, n_inner=4 * embed, activation_function="relu",
+                                    resid_pdrop=dropout, embd_pdrop=dropout, attn_pdrop=dropout, n_positions=1024,
+                                    action_tanh=True)
+    return DecisionTransformerModel(cfg)
+
+
+def write_json(path: str | None, payload: dict[str, Any]) -> None:
+    if not path:
+        return
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(payload, indent=2))
+    print(f"wrote {path}")

@@ -1,0 +1,142 @@
+"""Evaluation throughput: seqrl's batched evaluator vs the HF-blog / official-DT rollout loop on Hopper-v5.
+
+The peer loop runs one env, re-feeds the last K steps to transformers.DecisionTransformerModel at every
+step under torch.no_grad (no cache). seqrl steps --num-envs envs together with one batched forward per
+step, recomputing the exact K-step window (no approximate cache). Same architecture and size for both;
+weights are random unless --model gives a trained seqrl DT (its weights are then copied into the peer).
+
+    python bench/eval_throughput.py [--quick] [--num-envs 16] [--threads 1] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common import hf_decision_transformer, machine, peak_rss_mb, write_json  # noqa: E402
+
+from seqrl.data.spec import DataSpec  # noqa: E402
+from seqrl.evaluation.rollout import rollout  # noqa: E402
+from seqrl.hub import from_pretrained  # noqa: E402
+from seqrl.models.dt import DecisionTransformer, DTConfig, DTPolicy  # noqa: E402
+
+
+def hf_blog_loop(model, env_id: str, episodes: int, target: float, mean, std, scale: float, k: int, seed: int):
+    """The HF blog's evaluation: batch 1, whole K-step window every step, no cache."""
+    env = gym.make(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    steps, env_time, t0 = 0, 0.0, time.perf_counter()
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=seed + ep)
+        states = torch.from_numpy(obs).reshape(1, obs_dim).float()
+        actions = torch.zeros((0, act_dim))
+        rewards = torch.zeros(0)
+        target_return = torch.tensor(target / scale).reshape(1, 1)
+        timesteps = torch.tensor(0).reshape(1, 1)
+        done = False
+        t = 0
+        while not done:
+            actions = torch.cat([actions, torch.zeros((1, act_dim))], dim=0)
+            rewards = torch.cat([rewards, torch.zeros(1)])
+            with torch.no_grad():
+                s = ((states - mean) / std)[-k:].reshape(1, -1, obs_dim)
+                a = actions[-k:].reshape(1, -1, act_dim)
+                r = target_return[:, -k:].reshape(1, -1, 1)
+                ts = timesteps[:, -k:]
+                pad = k - s.shape[1]
+                mask = torch.cat([torch.zeros(pad), torch.ones(s.shape[1])]).long().reshape(1, -1)
+                s = torch.cat([torch.zeros((1, pad, obs_dim)), s], dim=1)
+                a = torch.cat([torch.zeros((1, pad, act_dim)), a], dim=1)
+                r = torch.cat([torch.zeros((1, pad, 1)), r], dim=1)
+                ts = torch.cat([torch.zeros((1, pad), dtype=torch.long), ts], dim=1)
+                out = model(states=s, actions=a, rewards=None, returns_to_go=r, timesteps=ts, attention_mask=mask,
+                            return_dict=True)
+                action = out.action_preds[0, -1]
+            actions[-1] = action
+            t_env = time.perf_counter()
+            obs, reward, term, trunc, _ = env.step(action.numpy())
+            env_time += time.perf_counter() - t_env
+            done = term or trunc
+            states = torch.cat([states, torch.from_numpy(obs).reshape(1, obs_dim).float()], dim=0)
+            rewards[-1] = reward
+            target_return = torch.cat([target_return, (target_return[0, -1] - reward / scale).reshape(1, 1)], dim=1)
+            t += 1
+            timesteps = torch.cat([timesteps, torch.ones((1, 1), dtype=torch.long) * t], dim=1)
+            steps += 1
+    total = time.perf_counter() - t0
+    return steps / total, env_time / total, steps
+
+
+def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
+    """Put seqrl's DT weights into the HF model (same architecture) so both act alike."""
+    sd = seqrl_model.state_dict()
+    hf_sd = hf.state_dict()
+    mapping = {"embed_timestep": "embed_timestep", "embed_return": "embed_return", "embed_state": "embed_state",
+               "embed_action": "embed_action", "embed_ln": "embed_ln", "predict_action": "predict_action.0"}
+    new = {}
+    for k, v in sd.items():
+        head, _, rest = k.partition(".")
+        if head == "gpt":
+            name = "encoder." + rest
+        else:
+            name = f"{mapping[head]}.{rest}"
+        if name in hf_sd and hf_sd[name].shape == v.shape:
+            new[name] = v
+    hf.load_state_dict(new, strict=False)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--model", default=None, help="a trained seqrl DT on Hopper-v5 (default: random weights)")
+    ap.add_argument("--episodes", type=int, default=32)
+    ap.add_argument("--num-envs", type=int, default=16)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--quick", action="store_true", help="a few episodes, under a minute")
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    episodes = 8 if args.quick else args.episodes
+    env_id = "Hopper-v5"
+    if args.model:
+        model = from_pretrained(args.model)
+    else:
+        torch.manual_seed(0)
+        env = gym.make(env_id)
+        spec = DataSpec(obs_dim=11, act_dim=3, discrete=False, action_low=[-1.0] * 3, action_high=[1.0] * 3,
+                        state_mean=[0.0] * 11, state_std=[1.0] * 11, max_ep_len=1000, env_id=env_id)
+        model = DecisionTransformer(DTConfig(), spec).eval()
+    spec = model.spec
+    hf = hf_decision_transformer(spec.obs_dim, spec.act_dim, spec.max_ep_len).eval()
+    copy_weights(model, hf)
+    mean, std = (torch.tensor(x, dtype=torch.float32) for x in (spec.state_mean, spec.state_std))
+    target = 3600.0
+
+    hf_rate, hf_env_share, hf_steps = hf_blog_loop(hf, env_id, max(2, episodes // 4), target, mean, std,
+                                                   model.cfg.return_scale, model.cfg.context_len, seed=0)
+    res = rollout(DTPolicy(model, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
+    rate = sum(res.lengths) / res.total_seconds
+    result = {
+        "machine": machine(), "env_id": env_id, "model": args.model or "random weights", "num_envs": args.num_envs,
+        "hf_loop": {"env_steps_per_s": hf_rate, "env_step_share": hf_env_share, "env_steps": hf_steps},
+        "seqrl": {"env_steps_per_s": rate, "env_step_share": res.env_step_seconds / res.total_seconds,
+                  "env_steps": int(sum(res.lengths)), "mean_return": float(np.mean(res.returns))},
+        "speedup_vs_hf_loop": rate / hf_rate, "peak_rss_mb": peak_rss_mb(),
+    }
+    print(f"{'loop':<28} {'env steps/s':>12} {'time in env.step':>17}")
+    print(f"{'HF blog (1 env, no cache)':<28} {hf_rate:>12.0f} {100 * hf_env_share:>16.0f}%")
+    print(f"{f'seqrl ({args.num_envs} envs, batched)':<28} {rate:>12.0f} "
+          f"{100 * result['seqrl']['env_step_share']:>16.0f}%")
+    print(f"speedup: {result['speedup_vs_hf_loop']:.1f}x   peak RSS {result['peak_rss_mb']:.0f} MB")
+    write_json(args.json, result)
+
+
+if __name__ == "__main__":
+    main()

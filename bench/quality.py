@@ -1,0 +1,92 @@
+"""Quality on the shared Hopper datasets: train each head through the real CLI, evaluate, tabulate.
+
+For each dataset x head x seed: `seqrl train` for a fixed step budget, then `seqrl eval` of the last model,
+10 episodes at the paper's target (3600 for Hopper). Writes bench/results/quality.json (merged with earlier
+runs of other datasets/heads) and prints normalized score mean +/- std over seeds and the wall times.
+
+    python bench/quality.py --datasets hopper-medium-replay-v5 --heads dt rvs-r bc bc10 --seeds 0 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RESULTS, ROOT, dataset_path, machine  # noqa: E402
+
+HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps)
+    "dt": ["--algo", "dt", "--warmup-steps", "1000"],
+    "rvs-r": ["--algo", "rvs-r"],
+    "bc": ["--algo", "bc"],
+    "bc10": ["--algo", "bc", "--top-percent", "10"],
+}
+
+
+def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, target: float, work: Path) -> dict:
+    out = work / f"{dataset}-{head}-s{seed}-{steps}"
+    seqrl = [sys.executable, "-c", "import sys; from seqrl.cli import main; sys.exit(main(sys.argv[1:]))"]
+    t0 = time.perf_counter()
+    if not (out / "checkpoints" / f"step-{steps}").is_dir():
+        subprocess.run([*seqrl, "train", "--dataset", str(dataset_path(dataset)), "--out", str(out), "--seed",
+                        str(seed), "--steps", str(steps), "--threads", "1", "--log-every", "1000",
+                        "--checkpoint-every", str(max(1000, steps // 5)), "--resume", *HEADS[head]],
+                       check=True, capture_output=True, text=True, cwd=ROOT)
+    train_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    subprocess.run([*seqrl, "eval", str(out), "--target", str(target), "--episodes", str(episodes), "--seed", "0",
+                    "--threads", "1", "--json", str(out / "bench-eval.json")],
+                   check=True, capture_output=True, text=True, cwd=ROOT)
+    (res,) = json.loads((out / "bench-eval.json").read_text())
+    return {"dataset": dataset, "head": head, "seed": seed, "steps": steps, "target": target,
+            "mean_return": res["mean_return"], "std_return": res["std_return"],
+            "normalized_score": res["normalized_score"], "episodes": episodes,
+            "train_seconds": train_s, "eval_seconds": time.perf_counter() - t0}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--datasets", nargs="+", default=["hopper-medium-replay-v5", "hopper-medium-expert-v5"])
+    ap.add_argument("--heads", nargs="+", default=list(HEADS), choices=list(HEADS))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    ap.add_argument("--steps-dt", type=int, default=20_000, help="DT steps (the paper trains 100k)")
+    ap.add_argument("--steps-mlp", type=int, default=10_000, help="RvS-R / BC steps")
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--target", type=float, default=3600.0)
+    ap.add_argument("--jobs", type=int, default=2, help="runs in parallel, one thread each")
+    ap.add_argument("--work", default=str(ROOT / "models" / "bench-quality"))
+    ap.add_argument("--json", default=str(RESULTS / "quality.json"))
+    args = ap.parse_args()
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+    cells = [(d, h, s) for d in args.datasets for h in args.heads for s in args.seeds]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        rows = list(pool.map(lambda c: run_one(c[0], c[1], c[2], args.steps_dt if c[1] == "dt" else args.steps_mlp,
+                                               args.episodes, args.target, work), cells))
+    path = Path(args.json)
+    old = json.loads(path.read_text())["rows"] if path.is_file() else []
+    key = lambda r: (r["dataset"], r["head"], r["seed"], r["steps"])  # noqa: E731
+    merged = {key(r): r for r in old}
+    merged.update({key(r): r for r in rows})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"machine": machine(), "command": " ".join(["python", "bench/quality.py", *sys.argv[1:]]),
+                                "rows": sorted(merged.values(), key=key)}, indent=2))
+    print(f"{'dataset':<26} {'head':<6} {'steps':>6} {'seeds':>5} {'normalized':>16} {'train min':>9}")
+    for d in args.datasets:
+        for h in args.heads:
+            cell = [r for r in rows if r["dataset"] == d and r["head"] == h]
+            ns = np.array([r["normalized_score"] for r in cell])
+            print(f"{d:<26} {h:<6} {cell[0]['steps']:>6} {len(cell):>5} {ns.mean():>9.1f} +/- {ns.std():>4.1f} "
+                  f"{np.mean([r['train_seconds'] for r in cell]) / 60:>9.1f}")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

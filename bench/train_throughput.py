@@ -1,0 +1,120 @@
+"""Training throughput: seqrl's DT step vs transformers.DecisionTransformerModel, same config, data, threads.
+
+Both take the same windows (seqrl's sampler) and do forward, masked-MSE action loss, backward, clip 0.25
+and an AdamW step; runs alternate so drift on the machine hits both alike.
+
+    python bench/train_throughput.py [--steps 30] [--repeats 5] [--threads 1] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from common import dataset_path, gemm_gflops, hf_decision_transformer, machine, median_rate, peak_rss_mb, write_json  # noqa: E402
+
+from seqrl.data.importers import load_source  # noqa: E402
+from seqrl.data.windows import FlatEpisodes, WindowSampler  # noqa: E402
+from seqrl.models.dt import DecisionTransformer, DTConfig  # noqa: E402
+from seqrl.training import make_spec, param_groups  # noqa: E402
+
+
+def flops_per_step(cfg: DTConfig, batch: int) -> float:
+    """Matmul FLOPs of forward + backward (3x forward) for one DT step."""
+    h, t = cfg.embed_dim, 3 * cfg.context_len
+    per_layer = 2 * t * (4 * h * h + 8 * h * h) + 2 * 2 * t * t * h  # qkv+proj, mlp; scores and values
+    return 3 * batch * cfg.n_layer * per_layer
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", default="hopper-medium-replay-v5")
+    ap.add_argument("--steps", type=int, default=30, help="optimizer steps per timed run")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+
+    data = load_source(str(dataset_path(args.dataset)))
+    spec = make_spec(data, args.dataset)
+    cfg = DTConfig()
+    sampler = WindowSampler(FlatEpisodes(data), cfg.context_len, args.batch_size, seed=0)
+    batches = [sampler.sample() for _ in range(args.steps)]
+
+    seqrl_model = DecisionTransformer(cfg, spec).train()
+    hf = hf_decision_transformer(spec.obs_dim, spec.act_dim, spec.max_ep_len).train()
+    mean, std = (torch.tensor(x, dtype=torch.float32) for x in (spec.state_mean, spec.state_std))
+
+    def optimizer(m):
+        return torch.optim.AdamW(param_groups(m, 1e-4), lr=1e-4)
+
+    opts = {"seqrl": optimizer(seqrl_model), "hf": optimizer(hf)}
+
+    def run_seqrl(autocast: bool = False):
+        def go() -> int:
+            opt = opts["seqrl"]
+            for b in batches:
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+                    loss = seqrl_model(b).loss
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(seqrl_model.parameters(), 0.25)
+                opt.step()
+            return len(batches)
+        return go
+
+    def run_hf() -> int:
+        opt = opts["hf"]
+        for b in batches:  # the HF blog's model inputs: normalized states, scaled returns, masked MSE
+            states = (b.observations - mean) / std
+            out = hf(states=states, actions=b.actions, rewards=b.rewards[..., None],
+                     returns_to_go=(b.returns_to_go / 1000.0)[..., None], timesteps=b.timesteps,
+                     attention_mask=b.attention_mask, return_dict=True)
+            m = b.attention_mask.bool()
+            loss = torch.mean((out.action_preds[m] - b.actions[m]) ** 2)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(hf.parameters(), 0.25)
+            opt.step()
+        return len(batches)
+
+    runs = {"seqrl_fp32": run_seqrl(False), "hf_fp32": run_hf, "seqrl_bf16": run_seqrl(True)}
+    for fn in runs.values():  # warm-up
+        fn()
+    rates: dict[str, list[float]] = {k: [] for k in runs}
+    for _ in range(args.repeats):  # alternate
+        for name, fn in runs.items():
+            rates[name].append(median_rate(fn, 1)[0])
+    import statistics
+
+    med = {k: statistics.median(v) for k, v in rates.items()}
+    gemm = gemm_gflops()
+    work = flops_per_step(cfg, args.batch_size)
+    result = {
+        "machine": machine(), "dataset": args.dataset, "batch_size": args.batch_size, "threads": args.threads,
+        "steps_per_s": med, "all_rates": rates,
+        "speedup_vs_hf_fp32": med["seqrl_fp32"] / med["hf_fp32"],
+        "speedup_bf16_vs_hf_fp32": med["seqrl_bf16"] / med["hf_fp32"],
+        "gflop_per_step": work / 1e9,
+        "achieved_gflops": {k: v * work / 1e9 for k, v in med.items()},
+        "gemm_256_gflops": gemm, "peak_rss_mb": peak_rss_mb(),
+    }
+    print(f"{'run':<12} {'steps/s':>8} {'ms/step':>8} {'GFLOP/s':>8}")
+    for k, v in med.items():
+        print(f"{k:<12} {v:>8.2f} {1000 / v:>8.1f} {v * work / 1e9:>8.1f}")
+    print(f"seqrl fp32 / HF fp32: {result['speedup_vs_hf_fp32']:.2f}x   seqrl bf16 / HF fp32: "
+          f"{result['speedup_bf16_vs_hf_fp32']:.2f}x   (256x256 fp32 GEMM: {gemm:.0f} GFLOP/s; "
+          f"{work / 1e9:.1f} GFLOP/step)   peak RSS {result['peak_rss_mb']:.0f} MB")
+    write_json(args.json, result)
+
+
+if __name__ == "__main__":
+    main()
