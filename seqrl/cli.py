@@ -49,6 +49,9 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
     if cfg.episodes <= 0 or cfg.num_envs <= 0:
         raise SeqrlError("--episodes and --num-envs must be > 0")
     env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
+    if cfg.video:
+        # headless MuJoCo rendering; the default GLFW backend aborts the process on a machine without a display
+        os.environ.setdefault("MUJOCO_GL", "egl")
     if cfg.threads:
         import torch
 

@@ -132,3 +132,19 @@ def test_sweep_outputs(trained, tmp_path):
     assert (out / "sweep.png").read_bytes()[:4] == b"\x89PNG"
     bad = seqrl("sweep", str(trained), "--targets", "1", "--target-range", "0", "1", "2")
     assert bad.returncode == 1 and "exactly one of" in bad.stderr
+
+
+def test_video_is_recorded_or_skipped_with_a_message(trained, tmp_path):
+    r = run("eval.py", str(trained), "--target", "-5", "--episodes", "1", "--video", str(tmp_path / "vid"))
+    assert r.returncode == 0, r.stderr
+    assert "mean return" in r.stdout
+    videos = list((tmp_path / "vid").glob("*.mp4"))
+    assert (videos and videos[0].stat().st_size > 1000) or "without video" in r.stdout
+
+
+def test_collect_with_a_trained_model(trained, tmp_path):
+    r = seqrl("collect", "--env", "Reacher-v5", "--policy", f"model:{trained}", "--target", "-5", "--episodes", "2",
+              "--out", str(tmp_path / "d"))
+    assert r.returncode == 0, r.stderr
+    info = json.loads(seqrl("data", "info", str(tmp_path / "d"), "--json").stdout)
+    assert info["episodes"] == 2 and info["transitions"] == 100

@@ -32,3 +32,19 @@ def run_backbone(gpt: GPT2Model, tokens: torch.Tensor, attention_mask: torch.Ten
     """tokens: [B, L, H] embedded; attention_mask: [B, L] (1 = valid) -> hidden states [B, L, H]."""
     position_ids = torch.zeros(tokens.shape[:2], dtype=torch.long, device=tokens.device)
     return gpt(inputs_embeds=tokens, attention_mask=attention_mask, position_ids=position_ids).last_hidden_state
+
+
+def gpt2_init(module: nn.Module, std: float = 0.02) -> None:
+    """GPT-2's initialisation for a head's own layers: N(0, std) weights, zero biases, unit LayerNorm.
+
+    Matters for the timestep table: PyTorch's default N(0, 1) leaves steps the data rarely reaches as
+    large random vectors that swamp the token; at std 0.02 an unseen step adds next to nothing.
+    """
+    for m in module.modules():
+        if isinstance(m, (nn.Linear, nn.Embedding)):
+            nn.init.normal_(m.weight, mean=0.0, std=std)
+            if isinstance(m, nn.Linear) and m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, nn.LayerNorm):
+            nn.init.ones_(m.weight)
+            nn.init.zeros_(m.bias)

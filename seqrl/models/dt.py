@@ -13,7 +13,7 @@ from torch import nn
 from seqrl.data.spec import DataSpec
 from seqrl.data.windows import Batch
 from seqrl.models.actions import UnitActions
-from seqrl.models.backbone import gpt2_backbone, run_backbone
+from seqrl.models.backbone import gpt2_backbone, gpt2_init, run_backbone
 
 
 @dataclass(frozen=True)
@@ -65,6 +65,9 @@ class DecisionTransformer(nn.Module):
         self.embed_state = nn.Linear(spec.obs_dim, h)
         self.embed_timestep = nn.Embedding(spec.max_ep_len, h)
         self.embed_ln = nn.LayerNorm(h)
+        for layer in (self.embed_action, self.predict_action, self.embed_return, self.embed_state,
+                      self.embed_timestep, self.embed_ln):
+            gpt2_init(layer)
         self.gpt = gpt2_backbone(h, cfg.n_layer, cfg.n_head, cfg.dropout, cfg.activation, 3 * cfg.context_len)
 
     # ---------------------------------------------------------------- model

@@ -1,0 +1,93 @@
+"""Regenerate the README's Results section from bench/results/*.json (no hand-typed numbers).
+
+    python bench/report.py            # rewrites the block between the results markers in README.md
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RESULTS, ROOT  # noqa: E402
+
+START, END = "<!-- results:start -->", "<!-- results:end -->"
+
+
+def load(name: str):
+    path = RESULTS / f"{name}.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def fmt_machine(m: dict) -> str:
+    return f"{m['date']}, {m['cores']}-core {m['cpu']}, torch {m['torch']}"
+
+
+def quality_section(q: dict) -> list[str]:
+    out = ["### Quality: Hopper-v5 shared datasets", "",
+           f"`{q['command']}` ({fmt_machine(q['machine'])}). Normalized score (D4RL hopper references) of the last "
+           "model, 10 episodes at target 3600, mean +/- std over seeds; wall time of one training run on one thread.",
+           "", "| dataset | head | steps | seeds | normalized score | mean return | train min |",
+           "|---|---|---|---|---|---|---|"]
+    rows = q["rows"]
+    for key in sorted({(r["dataset"], r["head"], r["steps"]) for r in rows}):
+        cell = [r for r in rows if (r["dataset"], r["head"], r["steps"]) == key]
+        ns = np.array([r["normalized_score"] for r in cell])
+        ret = np.array([r["mean_return"] for r in cell])
+        out.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(cell)} | {ns.mean():.1f} +/- {ns.std():.1f} | "
+                   f"{ret.mean():.0f} | {np.mean([r['train_seconds'] for r in cell]) / 60:.1f} |")
+    return out + [""]
+
+
+def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> list[str]:
+    out = ["### Speed", ""]
+    if train:
+        s = train["steps_per_s"]
+        out += [f"`python bench/train_throughput.py --json bench/results/train_throughput.json` "
+                f"({fmt_machine(train['machine'])}, {train['threads']} thread, DT paper config, batch "
+                f"{train['batch_size']}, median of {len(train['all_rates']['hf_fp32'])} alternating runs):", "",
+                "| training step | steps/s | ms/step | GFLOP/s | vs HF |", "|---|---|---|---|---|"]
+        for k, label in (("hf_fp32", "transformers DecisionTransformerModel, fp32"), ("seqrl_fp32", "seqrl DT, fp32"),
+                         ("seqrl_bf16", "seqrl DT, bf16 autocast")):
+            out.append(f"| {label} | {s[k]:.2f} | {1000 / s[k]:.0f} | {train['achieved_gflops'][k]:.0f} | "
+                       f"{s[k] / s['hf_fp32']:.2f}x |")
+        out += ["", f"Work per step {train['gflop_per_step']:.1f} GFLOP; a 256x256 fp32 GEMM runs at "
+                f"{train['gemm_256_gflops']:.0f} GFLOP/s on the same core.", ""]
+    if ev:
+        out += [f"`python bench/eval_throughput.py --json bench/results/eval_throughput.json` "
+                f"({fmt_machine(ev['machine'])}, Hopper-v5, {ev['model']}):", "",
+                "| rollout | env steps/s | time in env.step |", "|---|---|---|",
+                f"| HF blog loop (1 env, K-step window re-fed, no cache) | {ev['hf_loop']['env_steps_per_s']:.0f} | "
+                f"{100 * ev['hf_loop']['env_step_share']:.0f}% |",
+                f"| seqrl evaluator ({ev['num_envs']} envs, one batched exact forward) | "
+                f"{ev['seqrl']['env_steps_per_s']:.0f} | {100 * ev['seqrl']['env_step_share']:.0f}% |", "",
+                f"Speedup {ev['speedup_vs_hf_loop']:.1f}x.", ""]
+    if samp:
+        out += [f"`python bench/sampler_throughput.py`: {samp['batches_per_s']:,.0f} batches/s on {samp['dataset']} "
+                f"({samp['transitions']:,} transitions), {100 * samp['sampling_share_of_step']:.1f}% of a DT "
+                "training step.", ""]
+    return out
+
+
+def main() -> None:
+    lines = [START, ""]
+    q = load("quality")
+    if q:
+        lines += quality_section(q)
+    lines += speed_section(load("train_throughput"), load("eval_throughput"), load("sampler_throughput"))
+    lines.append(END)
+    readme = ROOT / "README.md"
+    text = readme.read_text()
+    if START not in text or END not in text:
+        raise SystemExit(f"README.md has no {START} ... {END} block")
+    head, rest = text.split(START, 1)
+    tail = rest.split(END, 1)[1]
+    readme.write_text(head + "\n".join(lines) + tail)
+    print("README.md results updated")
+
+
+if __name__ == "__main__":
+    main()
