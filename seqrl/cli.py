@@ -38,7 +38,10 @@ def cmd_train(argv: Sequence[str], prog: str) -> int:
     from seqrl.training import fit
 
     out = fit(cfg, model_cfg)
-    print(f"model saved to {out} (config.json + model.safetensors)")
+    from accelerate import PartialState
+
+    if PartialState().is_main_process:
+        print(f"model saved to {out} (config.json + model.safetensors)")
     return 0
 
 
@@ -230,3 +233,7 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = "seqrl") -> int:
 def entry() -> None:
     """Console script `seqrl`."""
     sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

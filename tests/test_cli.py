@@ -148,3 +148,32 @@ def test_collect_with_a_trained_model(trained, tmp_path):
     assert r.returncode == 0, r.stderr
     info = json.loads(seqrl("data", "info", str(tmp_path / "d"), "--json").stdout)
     assert info["episodes"] == 2 and info["transitions"] == 100
+
+
+def test_two_process_ddp_training_resumes_exactly(reacher_data, tmp_path):
+    """torchrun with 2 CPU processes (gloo): per-process RNG state, and a resumed run matches a straight one."""
+    import shutil
+
+    import torch
+    from safetensors.torch import load_file
+
+    def launch(out, steps, resume=False):
+        env = {**os.environ, "ACCELERATE_USE_CPU": "1", "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+               "-m", "seqrl", "train", "--dataset", str(reacher_data), "--out", str(out), "--steps", str(steps),
+               "--checkpoint-every", "2", *TINY] + (["--resume"] if resume else [])
+        r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r
+
+    launch(tmp_path / "straight", 4)
+    assert {p.name for p in (tmp_path / "straight" / "checkpoints" / "step-4").iterdir()} >= {
+        "rng-0.safetensors", "rng-1.safetensors"}
+    assert json.loads((tmp_path / "straight" / "checkpoints" / "step-4" / "state.json").read_text())[
+        "num_processes"] == 2
+    launch(tmp_path / "part", 2)
+    launch(tmp_path / "part", 4, resume=True)
+    a = load_file(str(tmp_path / "straight" / "model.safetensors"))
+    b = load_file(str(tmp_path / "part" / "model.safetensors"))
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=0, rtol=0, msg=k)

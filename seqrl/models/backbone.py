@@ -23,7 +23,9 @@ def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, act
                          embd_pdrop=dropout, attn_pdrop=dropout, bos_token_id=None, eos_token_id=None,
                          use_cache=False)
         cfg._attn_implementation = "sdpa"
-        return GPT2Model(cfg)
+        gpt = GPT2Model(cfg)
+        gpt.wte.weight.requires_grad_(False)  # tokens arrive embedded; an unused trainable table breaks DDP
+        return gpt
     finally:
         hf_logging.set_verbosity(verbosity)
 

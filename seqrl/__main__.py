@@ -1,0 +1,5 @@
+"""python -m seqrl: the seqrl command."""
+
+from seqrl.cli import entry
+
+entry()
