@@ -14,7 +14,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from seqrl.config import (CollectConfig, EvalConfig, OneLineParser, SweepConfig, TrainConfig, add_dataclass_args,
+from seqrl.config import (CollectConfig, EvalConfig, OneLineParser, RolloutConfig, SweepConfig, TrainConfig, add_dataclass_args,
                           config_from_args, parse_json_object)
 from seqrl.errors import SeqrlError
 
@@ -49,25 +49,13 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
     parser = OneLineParser(prog=prog, description="Roll a saved model out in its env at one or more target returns.")
     add_dataclass_args(parser, EvalConfig, positional=("model",))
     cfg = config_from_args(EvalConfig, parser.parse_args(argv))
-    if cfg.episodes <= 0 or cfg.num_envs <= 0:
-        raise SeqrlError("--episodes and --num-envs must be > 0")
-    env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
     if cfg.video:
         # headless MuJoCo rendering; the default GLFW backend aborts the process on a machine without a display
         os.environ.setdefault("MUJOCO_GL", "egl")
-    if cfg.threads:
-        import torch
-
-        torch.set_num_threads(cfg.threads)
     from seqrl.evaluation.evaluate import evaluate, format_table
-    from seqrl.hub import EVAL_RESULTS_NAME, from_pretrained, resolve_model_dir
+    from seqrl.hub import EVAL_RESULTS_NAME, resolve_model_dir
 
-    model = from_pretrained(cfg.model)
-    env_id = cfg.env or model.spec.env_id
-    if not env_id:
-        raise SeqrlError("the model does not record its env; pass --env")
-    if cfg.env is None and not env_kwargs:
-        env_kwargs = model.spec.env_kwargs
+    model, env_id, env_kwargs = _rollout_setup(cfg)
     targets = list(cfg.target) + [denormalize(s, model.spec) for s in cfg.target_normalized]
     targets = targets or [model.spec.return_max]
     results = evaluate(model, env_id, targets, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed,
@@ -84,6 +72,26 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
     return 0
 
 
+def _rollout_setup(cfg: RolloutConfig) -> tuple:
+    """Checks, threads, the model, and its env id and kwargs (the model's own unless --env is given)."""
+    if cfg.episodes <= 0 or cfg.num_envs <= 0:
+        raise SeqrlError("--episodes and --num-envs must be > 0")
+    env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    from seqrl.hub import from_pretrained
+
+    model = from_pretrained(cfg.model)
+    env_id = cfg.env or model.spec.env_id
+    if not env_id:
+        raise SeqrlError("the model does not record its env; pass --env")
+    if cfg.env is None and not env_kwargs:
+        env_kwargs = model.spec.env_kwargs
+    return model, env_id, env_kwargs
+
+
 def cmd_sweep(argv: Sequence[str], prog: str) -> int:
     parser = OneLineParser(prog=prog, description="Evaluate a model over many target returns: CSV, JSON and a plot.")
     add_dataclass_args(parser, SweepConfig, positional=("model",))
@@ -97,24 +105,12 @@ def cmd_sweep(argv: Sequence[str], prog: str) -> int:
         targets = [float(x) for x in np.linspace(lo, hi, int(n))]
     else:
         targets = list(cfg.targets)
-    if cfg.episodes <= 0 or cfg.num_envs <= 0:
-        raise SeqrlError("--episodes and --num-envs must be > 0")
-    env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
-    if cfg.threads:
-        import torch
-
-        torch.set_num_threads(cfg.threads)
     from accelerate import PartialState
 
     from seqrl.evaluation.sweep import sweep, write_outputs
-    from seqrl.hub import from_pretrained, resolve_model_dir
+    from seqrl.hub import resolve_model_dir
 
-    model = from_pretrained(cfg.model)
-    env_id = cfg.env or model.spec.env_id
-    if not env_id:
-        raise SeqrlError("the model does not record its env; pass --env")
-    if cfg.env is None and not env_kwargs:
-        env_kwargs = model.spec.env_kwargs
+    model, env_id, env_kwargs = _rollout_setup(cfg)
     rows = sweep(model, env_id, targets, list(cfg.seeds), cfg.episodes, cfg.num_envs, env_kwargs,
                  cfg.max_episode_steps, {"hold_target": cfg.hold_target})
     if PartialState().is_main_process:

@@ -78,8 +78,8 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
-class EvalConfig:
-    """Options of `seqrl eval`."""
+class RolloutConfig:
+    """Options shared by `seqrl eval` and `seqrl sweep`."""
 
     model: str = ""
     """A saved model directory or a Hub repo id."""
@@ -87,28 +87,34 @@ class EvalConfig:
     """Gymnasium env id (default: the env the model was trained for)."""
     env_kwargs: str = "{}"
     """JSON object of keyword arguments for gymnasium.make."""
+    episodes: int = 10
+    """Episodes per target (and seed)."""
+    num_envs: int = 10
+    """Environments stepped together, with one batched forward pass per step."""
+    max_episode_steps: Optional[int] = None
+    """Override the env's time limit."""
+    hold_target: bool = False
+    """RvS-R: keep w = target / H constant (the paper's form) instead of decrementing it by rewards."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+
+
+@dataclass(frozen=True)
+class EvalConfig(RolloutConfig):
+    """Options of `seqrl eval`."""
+
     target: list[float] = field(default_factory=list)
     """Target return (raw reward units); repeat for a small return-conditioning sweep. Default: the best return in the training data."""
     target_normalized: list[float] = field(default_factory=list)
     """Target as a normalized score (0 = random, 100 = expert reference return); repeatable."""
-    hold_target: bool = False
-    """RvS-R: keep w = target / H constant (the paper's form) instead of decrementing it by rewards."""
     goal: Optional[list[float]] = None
-    """RvS-G: the goal, one value per goal dimension (repeat --goal V for each)."""
-    episodes: int = 10
-    """Episodes per target."""
-    num_envs: int = 10
-    """Environments stepped together, with one batched forward pass per step."""
+    """RvS-G: the goal, one value per goal dimension (repeat --goal V for each; default: the env's goal)."""
     seed: int = 0
     """Episode i is reset with seed + i, so results do not depend on --num-envs."""
-    max_episode_steps: Optional[int] = None
-    """Override the env's time limit."""
     json: Optional[str] = None
     """Write the results (one object per target) to this JSON file."""
     video: Optional[str] = None
     """Record the first episode of each target as MP4 into this directory (needs a renderer)."""
-    threads: int = 0
-    """torch CPU threads (0: torch's default)."""
 
 
 @dataclass(frozen=True)
@@ -138,40 +144,31 @@ class CollectConfig:
 
 
 @dataclass(frozen=True)
-class SweepConfig:
+class SweepConfig(RolloutConfig):
     """Options of `seqrl sweep`: achieved vs commanded return."""
 
-    model: str = ""
-    """A saved model directory or a Hub repo id."""
-    env: Optional[str] = None
-    """Gymnasium env id (default: the env the model was trained for)."""
-    env_kwargs: str = "{}"
-    """JSON object of keyword arguments for gymnasium.make."""
     targets: list[float] = field(default_factory=list, metadata={"nargs": "+"})
     """Commanded returns, e.g. --targets 500 1000 2000."""
     target_range: list[float] = field(default_factory=list, metadata={"nargs": 3})
     """LO HI N: N evenly spaced targets from LO to HI (instead of --targets)."""
     seeds: list[int] = field(default_factory=lambda: [0], metadata={"nargs": "+"})
     """Evaluation seeds; each seed runs --episodes episodes per target."""
-    episodes: int = 10
-    """Episodes per target and seed."""
-    num_envs: int = 10
-    """Environments stepped together."""
-    max_episode_steps: Optional[int] = None
-    """Override the env's time limit."""
-    hold_target: bool = False
-    """RvS-R: constant w = target / H instead of the decremented form."""
     out: str = ""
     """Output directory for sweep.csv, sweep.json and sweep.png (default: MODEL/sweep)."""
-    threads: int = 0
-    """torch CPU threads (0: torch's default)."""
 
 
 # ---------------------------------------------------------------- dataclass -> argparse
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """The docstring under each field of a dataclass, read from its source."""
+    """The docstring under each field of a dataclass (and of its dataclass bases), read from the source."""
+    docs: dict[str, str] = {}
+    for klass in reversed([k for k in cls.__mro__ if dataclasses.is_dataclass(k)]):
+        docs.update(_own_field_docs(klass))
+    return docs
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
     tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
     body = tree.body[0].body  # type: ignore[attr-defined]
     docs: dict[str, str] = {}
