@@ -65,3 +65,15 @@ def space_to_json(space: gym.Space) -> dict[str, Any]:
 def env_max_steps(env: gym.Env) -> Optional[int]:
     """The env's time limit, if it has one."""
     return env.spec.max_episode_steps if env.spec is not None else None
+
+
+def _register() -> None:
+    """seqrl's own envs, under the `seqrl/` namespace."""
+    if "seqrl/Gamble-v0" in gym.registry:
+        return
+    gym.register("seqrl/Gamble-v0", entry_point="seqrl.envs.tabular:GambleEnv", max_episode_steps=1)
+    gym.register("seqrl/Gridworld-v0", entry_point="seqrl.envs.tabular:GridworldEnv", max_episode_steps=100)
+    gym.register("seqrl/Stochastic-v0", entry_point="seqrl.envs.stochastic:make_stochastic")
+
+
+_register()

@@ -1,0 +1,1 @@
+"""Diagnostics of return conditioning in stochastic MDPs."""
