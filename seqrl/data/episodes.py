@@ -1,7 +1,7 @@
 """The episode schema (Minari field names), stored with Hugging Face `datasets`, and its validation.
 
 One row per episode:
-    observations  [T, obs_dim] float32
+    observations  [T, obs_dim] float32 (one-hot for a Discrete observation space)
     actions       [T, act_dim] float32, or [T] int64 for discrete actions
     rewards       [T] float32 (raw)
     terminations  [T] bool  (the MDP ended: no bootstrapping past it)
@@ -167,6 +167,8 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
     def expected(key: str, space: Optional[dict]) -> tuple[tuple, str]:
         if space and space.get("type") == "Box":
             return tuple(space["shape"]), f"the env's {key.rstrip('s')} space is {tuple(space['shape'])}"
+        if space and space.get("type") == "Discrete" and key == "observations":
+            return (space["n"],), f"observations of a Discrete({space['n']}) space are stored one-hot"
         shape = np.shape(first.get(key))[1:]
         return shape, f"episode 0 has per-step shape {shape}"
 

@@ -44,12 +44,23 @@ def observation_space(env: gym.Env) -> gym.Space:
     return env.observation_space["observation"] if is_goal_env(env) else env.observation_space
 
 
-def split_observation(obs: Any) -> tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray]]:
-    """(observation, achieved_goal, desired_goal) of a goal env's dict observation; goals None otherwise."""
+def split_observation(obs: Any, space: Optional[gym.Space] = None
+                      ) -> tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray]]:
+    """(observation vector, achieved_goal, desired_goal): a goal env's dict split (goals None otherwise),
+    a Discrete observation one-hot encoded over `space.n`."""
     if isinstance(obs, dict):
         return (np.asarray(obs["observation"], np.float32), np.asarray(obs["achieved_goal"], np.float32),
                 np.asarray(obs["desired_goal"], np.float32))
+    if isinstance(space, gym.spaces.Discrete):
+        return one_hot(int(obs), int(space.n)), None, None
     return np.asarray(obs, np.float32), None, None
+
+
+def one_hot(index: int, n: int) -> np.ndarray:
+    """[n] float32 with a 1 at `index`."""
+    v = np.zeros(n, np.float32)
+    v[index] = 1.0
+    return v
 
 
 def space_to_json(space: gym.Space) -> dict[str, Any]:

@@ -1,6 +1,7 @@
 """Batched episodes: several envs stepped together, every action from one batched policy call.
 
-Episode i (0-based, per target) is reset with seed + i on whichever env slot runs it, so returns do
+Discrete observations reach the policy one-hot encoded; goal envs' dict observations are split into
+the observation vector and the desired goal. Episode i (0-based, per target) is reset with seed + i on whichever env slot runs it, so returns do
 not depend on the number of envs, and every env runs its share of episodes to the end (no bias
 toward short episodes). Only slots with an unfinished episode are stepped and fed to the policy.
 """
@@ -57,7 +58,7 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
             episode_of[slot] = next_episode
             t0 = time.perf_counter()
             raw, _ = envs[slot].reset(seed=seed + next_episode)
-            obs[slot] = split_observation(raw)
+            obs[slot] = split_observation(raw, envs[slot].observation_space)
             env_time += time.perf_counter() - t0
             if record:
                 traj[next_episode] = {k: [] for k in RECORDED}
@@ -97,7 +98,7 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
                     rec["desired_goal"].append(obs[slot][2])
             if render and ep == 0:
                 frames.append(_render(envs[slot]))
-            obs[slot] = split_observation(next_obs)
+            obs[slot] = split_observation(next_obs, envs[slot].observation_space)
             last_reward[slot] = reward
             if terminated or truncated:
                 finished.append(int(slot))
