@@ -127,6 +127,22 @@ def cmd_sweep(argv: Sequence[str], prog: str) -> int:
     return 0
 
 
+def cmd_diagnose(argv: Sequence[str], prog: str) -> int:
+    from seqrl.diagnostics.report import DiagnoseConfig, diagnose
+
+    parser = OneLineParser(prog=prog, description="Diagnose return conditioning on an env and dataset; compare fixes.")
+    add_dataclass_args(parser, DiagnoseConfig)
+    cfg = config_from_args(DiagnoseConfig, parser.parse_args(argv))
+    if cfg.threads:
+        import torch
+
+        torch.set_num_threads(cfg.threads)
+    report = diagnose(cfg)
+    print(report["verdict"])
+    print(f"wrote {Path(cfg.out) / 'report.json'}, report.md, calibration.png")
+    return 0
+
+
 def cmd_collect(argv: Sequence[str], prog: str) -> int:
     parser = OneLineParser(prog=prog, description="Make a dataset by rolling out a behaviour policy.")
     add_dataclass_args(parser, CollectConfig)
@@ -186,7 +202,7 @@ def cmd_push(argv: Sequence[str], prog: str) -> int:
 
 
 COMMANDS = {"train": cmd_train, "eval": cmd_eval, "sweep": cmd_sweep, "collect": cmd_collect, "data": cmd_data,
-            "push": cmd_push}
+            "diagnose": cmd_diagnose, "push": cmd_push}
 
 
 def denormalize(score: float, spec) -> float:

@@ -79,6 +79,9 @@ def test_resume_cli_continues(trained, tmp_path):
     (["collect", "--env", "NoSuchEnv-v0", "--episodes", "1", "--out", "/tmp/seqrl-never"], "cannot make env"),
     (["collect", "--env", "Reacher-v5", "--env-kwargs", "{bad", "--out", "/tmp/seqrl-never"], "not valid JSON"),
     (["frobnicate"], "unknown command"),
+    (["diagnose", "--env", "seqrl/Gamble-v0", "--relabel", "magic", "--out", "/tmp/seqrl-never"], "--relabel takes"),
+    (["diagnose", "--env", "seqrl/Gamble-v0", "--env-kwargs", '{"arms": [[[0.5, 1]]]}', "--out", "/tmp/seqrl-never"],
+     "sum to 1"),
 ])
 def test_errors_are_one_line(args, message):
     r = seqrl(*args)

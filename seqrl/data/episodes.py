@@ -6,7 +6,8 @@ One row per episode:
     rewards       [T] float32 (raw)
     terminations  [T] bool  (the MDP ended: no bootstrapping past it)
     truncations   [T] bool  (a time limit cut the episode)
-and, for goal-conditioned envs (dict observations as gymnasium-robotics uses them):
+optionally `returns_to_go` [T] float32 (relabelled targets, e.g. by ESPER; default: computed from
+rewards), and, for goal-conditioned envs (dict observations as gymnasium-robotics uses them):
     achieved_goal [T, goal_dim] float32, desired_goal [T, goal_dim] float32
 plus `metadata.json`: env id and kwargs, observation/action spaces, reference returns, source.
 """

@@ -51,7 +51,8 @@ class FlatEpisodes:
         self.actions = torch.from_numpy(actions.astype(np.int64 if actions.ndim == 1 else np.float32))
         rewards = cat("rewards").astype(np.float64)
         self.rewards = torch.from_numpy(rewards.astype(np.float32))  # [N]
-        self.returns_to_go = torch.from_numpy(flat_returns_to_go(rewards, self.ends).astype(np.float32))  # [N]
+        rtg = cat("returns_to_go") if "returns_to_go" in eps[0] else flat_returns_to_go(rewards, self.ends)
+        self.returns_to_go = torch.from_numpy(rtg.astype(np.float32))  # [N] relabelled where the data says so
         self.terminations = torch.from_numpy(cat("terminations").astype(bool))  # [N]
         episode_of = np.repeat(np.arange(len(eps)), lengths)
         self.episode_start = torch.from_numpy(self.starts[episode_of])  # [N] flat index of the step's episode start

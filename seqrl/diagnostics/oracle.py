@@ -25,8 +25,9 @@ def tables(env: Any) -> tuple[dict, np.ndarray, int, int]:
     return P, mu, n_s, n_a
 
 
-def value_iteration(P: dict, n_s: int, n_a: int, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """Optimal values V[t, s] (t = 0..horizon, V[horizon] = 0) and greedy actions pi[t, s]."""
+def value_iteration(P: dict, n_s: int, n_a: int, horizon: int, maximize: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Optimal values V[t, s] (t = 0..horizon, V[horizon] = 0) and greedy actions pi[t, s]
+    (maximize=False: the worst policy's, the low end of what any policy can achieve)."""
     V = np.zeros((horizon + 1, n_s))
     pi = np.zeros((horizon, n_s), dtype=np.int64)
     for t in range(horizon - 1, -1, -1):
@@ -34,15 +35,15 @@ def value_iteration(P: dict, n_s: int, n_a: int, horizon: int) -> tuple[np.ndarr
         for s in range(n_s):
             for a in range(n_a):
                 Q[s, a] = sum(p * (r + (0.0 if done else V[t + 1, ns])) for p, ns, r, done in P[s][a])
-        V[t] = Q.max(1)
-        pi[t] = Q.argmax(1)
+        V[t] = Q.max(1) if maximize else Q.min(1)
+        pi[t] = Q.argmax(1) if maximize else Q.argmin(1)
     return V, pi
 
 
-def oracle_return(env: Any, horizon: int) -> float:
-    """The optimal expected return from the start distribution within `horizon` steps."""
+def oracle_return(env: Any, horizon: int, maximize: bool = True) -> float:
+    """The optimal (maximize=False: the worst) expected return from the start distribution within `horizon` steps."""
     P, mu, n_s, n_a = tables(env)
-    V, _ = value_iteration(P, n_s, n_a, horizon)
+    V, _ = value_iteration(P, n_s, n_a, horizon, maximize)
     return float(mu @ V[0])
 
 
