@@ -114,6 +114,8 @@ def cmd_sweep(argv: Sequence[str], prog: str) -> int:
     rows = sweep(model, env_id, targets, list(cfg.seeds), cfg.episodes, cfg.num_envs, env_kwargs,
                  cfg.max_episode_steps, {"hold_target": cfg.hold_target})
     if PartialState().is_main_process:
+        if not cfg.out and not Path(cfg.model).is_dir():
+            raise SeqrlError("--out is required when MODEL is a Hub repo id")
         out = Path(cfg.out) if cfg.out else resolve_model_dir(cfg.model) / "sweep"
         paths = write_outputs(rows, out, model.spec, env_id)
         print(f"{'target':>10} {'mean':>10} {'std':>8} {'normalized':>10}  (over seeds {list(cfg.seeds)})")
@@ -236,6 +238,9 @@ def main(argv: Optional[Sequence[str]] = None, prog: str = "seqrl") -> int:
         return COMMANDS[argv[0]](argv[1:], f"{prog} {argv[0]}")
     except SeqrlError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
+        return 1
+    except OSError as e:  # unwritable --out, a directory where a file should go, ...
+        print(f"{prog}: error: {e.strerror or e}: {e.filename or ''}".rstrip(": "), file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)

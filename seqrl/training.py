@@ -8,6 +8,7 @@ a hidden temporary directory and renamed into place, so a directory named step-N
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -50,8 +51,10 @@ def make_spec(data: Episodes, source: str, max_ep_len: Optional[int] = None) -> 
         n, act_dim = 0, act.shape[1]
         if space.get("type") == "Box":
             low, high = list(space["low"]), list(space["high"])
-        else:  # no env known: the data's own range
-            low, high = act.min(0).tolist(), act.max(0).tolist()
+        else:  # no env known: the data's own range, widened by 1 where a dimension is constant
+            lo, hi = act.min(0), act.max(0)
+            flat_dim = hi <= lo
+            low, high = np.where(flat_dim, lo - 1, lo).tolist(), np.where(flat_dim, hi + 1, hi).tolist()
     longest = int(data.lengths.max())
     goals = np.concatenate([e["achieved_goal"] for e in data.episodes]).astype(np.float64) if data.has_goals else None
     goal_fields = {} if goals is None else {"goal_dim": goals.shape[1], "goal_mean": goals.mean(0).tolist(),
@@ -167,7 +170,8 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
 
     start = 0
     if cfg.resume and existing:
-        start = load_checkpoint(existing[-1], accelerator, model, optimizer, scheduler, sampler, training_dict)
+        start = load_checkpoint(existing[-1], accelerator, model, optimizer, scheduler, sampler, training_dict,
+                                dataclasses.asdict(model_cfg))
         if main:
             print(f"resumed from {existing[-1]} (step {start})")
     elif cfg.resume and main:
@@ -217,7 +221,7 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
             accelerator.wait_for_everyone()
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             save_checkpoint(out, done, accelerator, model, optimizer, scheduler, sampler, training_dict,
-                            cfg.keep_checkpoints)
+                            cfg.keep_checkpoints, dataclasses.asdict(model_cfg))
     bar.close()
     if main:
         save_pretrained(accelerator.unwrap_model(model), out, {**training_dict, "trained_steps": cfg.steps})
@@ -269,7 +273,8 @@ def _rng_state(sampler: WindowSampler) -> dict[str, torch.Tensor]:
 
 
 def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimizer: Any, scheduler: Any,
-                    sampler: WindowSampler, training_dict: dict[str, Any], keep: int) -> Path:
+                    sampler: WindowSampler, training_dict: dict[str, Any], keep: int,
+                    model_dict: dict[str, Any]) -> Path:
     """Write OUT/checkpoints/step-N atomically (temporary directory, then rename)."""
     root = out / CHECKPOINT_DIR
     final = root / f"step-{step}"
@@ -286,7 +291,7 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
                   str(tmp / "model.safetensors"))
         torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
         state = {"step": step, "scheduler": scheduler.state_dict(), "training": training_dict,
-                 "num_processes": accelerator.num_processes}
+                 "model": model_dict, "num_processes": accelerator.num_processes}
         if accelerator.scaler is not None:
             state["scaler"] = accelerator.scaler.state_dict()
         (tmp / "state.json").write_text(json.dumps(state))
@@ -302,19 +307,22 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
     return final
 
 
+# options a resumed run may change (--steps only with a constant schedule: cosine decays toward --steps)
 RESUME_MAY_DIFFER = {"out", "steps", "resume", "eval_every", "eval_episodes", "eval_target", "log_every", "log_with",
                      "checkpoint_every", "keep_checkpoints", "threads"}
 
 
 def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, scheduler: Any,
-                    sampler: WindowSampler, training_dict: dict[str, Any]) -> int:
+                    sampler: WindowSampler, training_dict: dict[str, Any], model_dict: dict[str, Any]) -> int:
     """Restore everything saved by save_checkpoint; returns the step to continue from."""
     state = json.loads((path / "state.json").read_text())
-    saved = state["training"]
-    changed = [k for k in training_dict if k not in RESUME_MAY_DIFFER and saved.get(k) != training_dict[k]]
+    saved = {**state["training"], **state.get("model", {})}
+    current = {**training_dict, **(json.loads(json.dumps(model_dict)) if "model" in state else {})}
+    may_differ = RESUME_MAY_DIFFER - ({"steps"} if training_dict["schedule"] == "cosine" else set())
+    changed = [k for k in current if k not in may_differ and saved.get(k) != current[k]]
     if changed:
         raise SeqrlError(f"--resume with different options than the checkpoint: "
-                         + ", ".join(f"--{k.replace('_', '-')} {saved.get(k)!r} -> {training_dict[k]!r}"
+                         + ", ".join(f"--{k.replace('_', '-')} {saved.get(k)!r} -> {current[k]!r}"
                                      for k in changed))
     if state["num_processes"] != accelerator.num_processes:
         raise SeqrlError(f"checkpoint was written by {state['num_processes']} processes, this run has "

@@ -79,6 +79,10 @@ def test_resume_cli_continues(trained, tmp_path):
     (["collect", "--env", "NoSuchEnv-v0", "--episodes", "1", "--out", "/tmp/seqrl-never"], "cannot make env"),
     (["collect", "--env", "Reacher-v5", "--env-kwargs", "{bad", "--out", "/tmp/seqrl-never"], "not valid JSON"),
     (["frobnicate"], "unknown command"),
+    (["train", "--dataset", "x.hdf5", "--n-head", "3"], "must be a positive multiple of --n-head"),
+    (["train", "--dataset", "x.hdf5", "--activation", "gelu2"], "--activation 'gelu2' unknown"),
+    (["train", "--dataset", "x.hdf5", "--dropout", "1.5"], "--dropout must be in [0, 1)"),
+    (["train", "--algo", "bc", "--dataset", "x.hdf5", "--hidden-dim", "0"], "--hidden-dim must be >= 1"),
     (["diagnose", "--env", "seqrl/Gamble-v0", "--relabel", "magic", "--out", "/tmp/seqrl-never"], "--relabel takes"),
     (["diagnose", "--env", "seqrl/Gamble-v0", "--env-kwargs", '{"arms": [[[0.5, 1]]]}', "--out", "/tmp/seqrl-never"],
      "sum to 1"),
@@ -180,3 +184,10 @@ def test_two_process_ddp_training_resumes_exactly(reacher_data, tmp_path):
     b = load_file(str(tmp_path / "part" / "model.safetensors"))
     for k in a:
         torch.testing.assert_close(a[k], b[k], atol=0, rtol=0, msg=k)
+
+
+def test_file_system_errors_are_one_line(trained, tmp_path):
+    (tmp_path / "adir").mkdir()
+    r = run("eval.py", str(trained), "--target", "-5", "--episodes", "1", "--json", str(tmp_path / "adir"))
+    assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert "Is a directory" in r.stderr

@@ -31,9 +31,11 @@ def test_collect_is_deterministic_and_independent_of_num_envs(tmp_path):
     _, a = collect("Reacher-v5", "expert:0.3", 3, str(tmp_path / "a"), seed=5, num_envs=1)
     _, b = collect("Reacher-v5", "expert:0.3", 3, str(tmp_path / "b"), seed=5, num_envs=1)
     np.testing.assert_array_equal(a.episodes[2]["actions"], b.episodes[2]["actions"])
-    _, c = collect("Reacher-v5", "expert", 3, str(tmp_path / "c"), seed=5, num_envs=3)
-    _, d = collect("Reacher-v5", "expert", 3, str(tmp_path / "d"), seed=5, num_envs=1)
-    np.testing.assert_allclose(c.returns, d.returns)
+    for policy in ("expert:0.3", "random"):
+        _, c = collect("Reacher-v5", policy, 3, str(tmp_path / f"c-{policy}"), seed=5, num_envs=3)
+        _, d = collect("Reacher-v5", policy, 3, str(tmp_path / f"d-{policy}"), seed=5, num_envs=1)
+        np.testing.assert_allclose(c.returns, d.returns)
+        np.testing.assert_array_equal(c.episodes[1]["actions"], d.episodes[1]["actions"])
 
 
 @pytest.mark.parametrize("spec, message", [("expert:abc", "needs a number"), ("expert:-1", ">= 0"),

@@ -135,3 +135,25 @@ def test_missing_sources_are_clear(tmp_path):
     (tmp_path / "x.hdf5").write_text("not hdf5")
     with pytest.raises(SeqrlError, match="cannot read"):
         load_source(str(tmp_path / "x.hdf5"))
+
+
+def test_relabelled_returns_survive_save_and_load(synthetic, tmp_path):
+    for i, ep in enumerate(synthetic.episodes):
+        ep["returns_to_go"] = np.full(len(ep["rewards"]), float(i), np.float32)
+    synthetic.save(tmp_path / "r")
+    back = Episodes.load(tmp_path / "r")
+    np.testing.assert_array_equal(back.episodes[3]["returns_to_go"], np.full(12, 3.0, np.float32))
+    from seqrl.data.windows import FlatEpisodes
+
+    assert FlatEpisodes(back).returns_to_go[5:14].tolist() == [1.0] * 9  # the sampler uses them
+
+
+def test_empty_parquet_episode_is_named(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows = {"observations": [[[0.0] * 11], []], "actions": [[[0.1] * 3], []], "rewards": [[1.0], []],
+            "dones": [[True], []]}
+    pq.write_table(pa.table(rows), tmp_path / "hopper-x.parquet")
+    with pytest.raises(SeqrlError, match="episode 1: empty episode"):
+        load_source(str(tmp_path / "hopper-x.parquet"))

@@ -77,6 +77,14 @@ def test_refuses_to_overwrite_a_run_and_checks_resume_options(synthetic, tmp_pat
         fit(cfg(out, steps=3), TINY_DT, synthetic)
     with pytest.raises(SeqrlError, match="--lr"):
         fit(cfg(out, steps=6, lr=5e-4, resume=True), TINY_DT, synthetic)
+    import dataclasses
+
+    with pytest.raises(SeqrlError, match="--dropout 0.1 -> 0.2"):
+        fit(cfg(out, steps=6, resume=True), dataclasses.replace(TINY_DT, dropout=0.2), synthetic)
+    cosine = tmp_path / "cosine"
+    fit(cfg(cosine, steps=3, schedule="cosine"), TINY_DT, synthetic)
+    with pytest.raises(SeqrlError, match="--steps 3 -> 6"):
+        fit(cfg(cosine, steps=6, schedule="cosine", resume=True), TINY_DT, synthetic)
 
 
 @pytest.mark.parametrize("kw, message", [

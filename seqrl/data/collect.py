@@ -100,38 +100,49 @@ EXPERTS: dict[str, Callable[[Any], Callable[..., np.ndarray]]] = {
 }
 
 
-class RandomPolicy:
-    """Uniform samples from the action space, seeded."""
+class EpisodeSeeded:
+    """Per-slot generators reseeded from (seed, episode index) at each reset, so collected data does not
+    depend on --num-envs or on the order in which slots finish."""
+
+    def __init__(self, seed: int):
+        self.seed = seed
+        self.rngs: dict[int, np.random.Generator] = {}
+
+    def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
+        for j, slot in enumerate(slots):
+            ep = int(episodes[j]) if episodes is not None else int(slot)
+            self.rngs[int(slot)] = np.random.default_rng([self.seed, ep])
+
+
+class RandomPolicy(EpisodeSeeded):
+    """Uniform samples from a Box or Discrete action space."""
 
     def __init__(self, action_space: Any, seed: int):
+        super().__init__(seed)
         self.space = action_space
-        self.space.seed(seed)
-
-    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
-        pass
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
-        return np.stack([self.space.sample() for _ in slots])
+        if hasattr(self.space, "n"):
+            return np.array([self.rngs[int(s)].integers(self.space.n) for s in slots])
+        return np.stack([self.rngs[int(s)].uniform(self.space.low, self.space.high).astype(self.space.dtype)
+                         for s in slots])
 
 
-class ScriptedPolicy:
+class ScriptedPolicy(EpisodeSeeded):
     """A scripted controller, optionally with Gaussian action noise of std `noise` clipped to the bounds."""
 
     def __init__(self, controller: Callable[..., np.ndarray], action_space: Any, noise: float, seed: int,
                  gain: float = 1.0):
+        super().__init__(seed)
         self.controller, self.noise, self.gain = controller, noise, gain
         self.low, self.high = action_space.low, action_space.high
-        self.rng = np.random.default_rng(seed)
-
-    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
-        pass
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
         a = self.controller(obs, goal=goal, gain=self.gain)
         if self.noise > 0:
-            a = a + self.rng.normal(0.0, self.noise, size=a.shape)
+            a = a + np.stack([self.rngs[int(s)].normal(0.0, self.noise, size=a.shape[1:]) for s in slots])
         return np.clip(a, self.low, self.high).astype(np.float32)
 
 

@@ -83,6 +83,9 @@ class Episodes:
         names = FIELDS + (GOAL_FIELDS if self.has_goals else ())
         for k in GOAL_FIELDS if self.has_goals else ():
             features[k] = datasets.Array2D(shape=(None, self.episodes[0][k].shape[1]), dtype="float32")
+        if "returns_to_go" in self.episodes[0]:
+            names += ("returns_to_go",)
+            features["returns_to_go"] = datasets.Sequence(datasets.Value("float32"))
         columns = {k: [e[k] for e in self.episodes] for k in names}
         ds = datasets.Dataset.from_dict(columns, features=features)
         datasets.disable_progress_bars()
@@ -106,10 +109,10 @@ class Episodes:
         if not (path / METADATA_FILE).is_file():
             raise SeqrlError(f"{path} is not a seqrl dataset (no {METADATA_FILE})")
         ds = datasets.load_from_disk(str(path / "episodes")).with_format("numpy")
-        names = FIELDS + tuple(k for k in GOAL_FIELDS if k in ds.column_names)
+        names = FIELDS + tuple(k for k in (*GOAL_FIELDS, "returns_to_go") if k in ds.column_names)
         cols = {k: ds[k] for k in names}
         dtypes = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool,
-                  "achieved_goal": np.float32, "desired_goal": np.float32}
+                  "achieved_goal": np.float32, "desired_goal": np.float32, "returns_to_go": np.float32}
         episodes = []
         for i in range(len(ds)):
             ep = {k: np.asarray(cols[k][i], dtype=dtypes.get(k)) for k in names}
@@ -186,7 +189,7 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
         if goal_keys and len(goal_keys) != len(GOAL_FIELDS) or bool(goal_keys) != data.has_goals:
             raise SeqrlError(f"episode {i}: fields 'achieved_goal' and 'desired_goal' must be given together "
                              "and in every episode")
-        for k in FIELDS + goal_keys:
+        for k in FIELDS + goal_keys + (("returns_to_go",) if "returns_to_go" in ep else ()):
             if len(ep[k]) != n:
                 raise SeqrlError(f"episode {i}: field '{k}' has {len(ep[k])} steps but 'rewards' has {n}")
         for k in ("observations", "actions", "rewards") + goal_keys:

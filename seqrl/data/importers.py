@@ -16,8 +16,9 @@ from seqrl.data.episodes import METADATA_FILE, Episodes, validate
 from seqrl.data.scores import reference_returns
 from seqrl.errors import SeqrlError
 
-D4RL_TASKS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5", "walker": "Walker2d-v5",
-              "ant": "Ant-v5"}
+# D4RL task prefix -> the gymnasium env with the same observation and action spaces (D4RL's ant has 111
+# observation dims, which no plain Ant-v5 has: pass --env for it)
+D4RL_TASKS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5", "walker": "Walker2d-v5"}
 
 
 def guess_env_id(name: str) -> Optional[str]:
@@ -65,6 +66,8 @@ def split_flat(observations: np.ndarray, actions: np.ndarray, rewards: np.ndarra
         ends = np.append(ends, len(rewards))
     starts = np.concatenate([[0], ends[:-1]])
     episodes = []
+    if len(rewards) == 0:
+        raise SeqrlError("the file holds no transitions")
     for s, e in zip(starts, ends):
         term = terminals[s:e].copy()
         trunc = timeouts[s:e].copy() & ~term
@@ -117,6 +120,8 @@ def load_hub_dt_table(table: Any, source: str, env_id: Optional[str] = None) -> 
     episodes = []
     for i, row in enumerate(table.to_pylist() if hasattr(table, "to_pylist") else table):
         dones = np.asarray(row["dones"], bool)
+        if len(dones) == 0:
+            raise SeqrlError(f"{source}: episode {i}: empty episode (0 steps)")
         term = dones.copy()
         term[:-1] = False
         if dones[:-1].any():

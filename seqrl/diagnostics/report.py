@@ -107,9 +107,9 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
         if m not in ("esper", "expected"):
             raise SeqrlError(f"--relabel takes esper, expected or none; got {m!r}")
     env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
+    env = make_env(cfg.env, env_kwargs)  # before anything is written: a bad env leaves no folder behind
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    env = make_env(cfg.env, env_kwargs)
     horizon = cfg.horizon or env_max_steps(env)
     if cfg.dataset:
         data, source = load_source(cfg.dataset), cfg.dataset

@@ -11,8 +11,9 @@ import numpy as np
 
 
 class Policy(Protocol):
-    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
-        """Begin new episodes in env `slots` ([M] int) commanded to reach `targets` ([M] raw return)."""
+    def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
+        """Begin new episodes in env `slots` ([M] int) commanded to reach `targets` ([M] raw return);
+        `episodes` ([M]) are their indices, for policies with per-episode randomness."""
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:

@@ -67,7 +67,7 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
             next_episode += 1
         started = [s for s in slots if episode_of[s] >= 0]
         if started:
-            policy.reset(np.full(len(started), float(target)), np.array(started))
+            policy.reset(np.full(len(started), float(target)), np.array(started), episodes=episode_of[started])
             last_reward[started] = 0.0
 
     start(list(range(num_envs)))

@@ -12,6 +12,7 @@ from torch import nn
 
 from seqrl.data.spec import DataSpec
 from seqrl.data.windows import Batch
+from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
 from seqrl.models.backbone import gpt2_backbone, gpt2_init, run_backbone
 
@@ -34,6 +35,20 @@ class DTConfig:
     """Returns-to-go are divided by this before embedding."""
     activation: str = "relu"
     """MLP activation inside the GPT-2 blocks."""
+
+    def __post_init__(self) -> None:
+        from transformers.activations import ACT2FN
+
+        if self.embed_dim < 1 or self.n_head < 1 or self.embed_dim % self.n_head:
+            raise SeqrlError(f"--embed-dim ({self.embed_dim}) must be a positive multiple of --n-head ({self.n_head})")
+        if self.n_layer < 1 or self.context_len < 1:
+            raise SeqrlError("--n-layer and --context-len must be >= 1")
+        if not 0 <= self.dropout < 1:
+            raise SeqrlError(f"--dropout must be in [0, 1); got {self.dropout}")
+        if self.return_scale <= 0:
+            raise SeqrlError(f"--return-scale must be > 0; got {self.return_scale}")
+        if self.activation not in ACT2FN:
+            raise SeqrlError(f"--activation {self.activation!r} unknown; e.g. relu, gelu, gelu_new, silu")
 
 
 @dataclass
@@ -143,7 +158,7 @@ class DTPolicy:
         self.t = np.zeros(num_envs, dtype=np.int64)
         self.target = torch.zeros(num_envs, dtype=torch.float64)
 
-    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
+    def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
         """Start new episodes in `slots` ([M] indices) with commanded returns `targets` ([M])."""
         slots = torch.as_tensor(slots)
         for buf in (self.obs, self.actions, self.rtg, self.timesteps, self.mask):
@@ -165,7 +180,9 @@ class DTPolicy:
         self.rtg[s, -1] = self.target[s].float()
         self.timesteps[s, -1] = torch.as_tensor(self.t[slots])
         self.mask[s, -1] = 1
-        action = self.model.act(self.obs[s], self.actions[s], self.rtg[s], self.timesteps[s], self.mask[s])
+        dev = self.model.state_mean.device  # buffers live on the CPU; the model may not
+        action = self.model.act(*(b[s].to(dev) for b in (self.obs, self.actions, self.rtg, self.timesteps,
+                                                            self.mask))).cpu()
         self.actions[s, -1] = action.to(self.actions.dtype)
         self.t[slots] += 1
         return action.numpy()

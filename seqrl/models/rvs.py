@@ -39,6 +39,12 @@ class RvSConfig:
     goal_dims: list[int] = field(default_factory=list)
     """Observation dimensions that form the goal for RvS-G (empty: the whole observation)."""
 
+    def __post_init__(self) -> None:
+        if self.hidden_dim < 1 or self.n_layers < 0:
+            raise SeqrlError("--hidden-dim must be >= 1 and --n-layers >= 0")
+        if not 0 <= self.dropout < 1:
+            raise SeqrlError(f"--dropout must be in [0, 1); got {self.dropout}")
+
     @property
     def context_len(self) -> int:
         """RvS sees one step: windows of length 1."""
@@ -141,7 +147,7 @@ class RvSPolicy:
                 raise SeqrlError(f"--goal has {len(goal)} values; this model's goals have {len(model.goal_index)}")
             self.goal = None if goal is None else torch.tensor(goal, dtype=torch.float32)
 
-    def reset(self, targets: np.ndarray, slots: np.ndarray) -> None:
+    def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
         self.remaining[slots] = targets
         self.initial[slots] = targets
         self.t[slots] = 0
@@ -168,4 +174,6 @@ class RvSPolicy:
                 raise SeqrlError("an rvs-g model needs a goal: this env has none, so pass --goal with one value "
                                  "per goal dimension")
         self.t[slots] += 1
-        return self.model.act(torch.as_tensor(obs, dtype=torch.float32), outcome).numpy()
+        dev = self.model.state_mean.device
+        return self.model.act(torch.as_tensor(obs, dtype=torch.float32).to(dev),
+                              None if outcome is None else outcome.to(dev)).cpu().numpy()
