@@ -44,6 +44,8 @@ class EsperConfig:
     """Adam learning rate."""
     temperature: float = 1.0
     """Gumbel-softmax temperature of the cluster assignment."""
+    adversary_steps: int = 3
+    """Adversary updates per encoder update (a stronger adversary catches outcome-coding clusters sooner)."""
 
 
 def _padded(data: Episodes) -> dict[str, torch.Tensor]:
@@ -183,10 +185,11 @@ def esper_clusters(data: Episodes, cfg: EsperConfig = EsperConfig(), seed: int =
             return (((pred - outcome_n[i]) ** 2).mean(-1) * m).sum() / m.sum()
 
         # adversary: predict the outcome from (s, a, cluster) as well as it can
-        loss_adv = adv_loss(c_t.detach())
-        opt_adv.zero_grad()
-        loss_adv.backward()
-        opt_adv.step()
+        for _ in range(cfg.adversary_steps):
+            loss_adv = adv_loss(c_t.detach())
+            opt_adv.zero_grad()
+            loss_adv.backward()
+            opt_adv.step()
         # encoder + policy: actions from the cluster, while making the cluster useless to the adversary
         loss = act_loss - cfg.adversary_weight * adv_loss(c_t)
         opt.zero_grad()
