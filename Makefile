@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 SEQRL := $(VENV)/bin/seqrl
-THREADS ?= 2
+THREADS ?= 1  # one torch thread: robust when the machine is shared; `make demo THREADS=2` on an idle one
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
