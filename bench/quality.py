@@ -70,14 +70,16 @@ def main() -> None:
     with ThreadPoolExecutor(args.jobs) as pool:
         rows = list(pool.map(lambda c: run_one(c[0], c[1], c[2], args.steps_dt if c[1] == "dt" else args.steps_mlp,
                                                args.episodes, args.target, work), cells))
+    command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])
+    for r in rows:
+        r["command"] = command
     path = Path(args.json)
     old = json.loads(path.read_text())["rows"] if path.is_file() else []
     key = lambda r: (r["dataset"], r["head"], r["seed"], r["steps"])  # noqa: E731
     merged = {key(r): r for r in old}
     merged.update({key(r): r for r in rows})
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"machine": machine(), "command": " ".join(["python", "bench/quality.py", *sys.argv[1:]]),
-                                "rows": sorted(merged.values(), key=key)}, indent=2))
+    path.write_text(json.dumps({"machine": machine(), "rows": sorted(merged.values(), key=key)}, indent=2))
     print(f"{'dataset':<26} {'head':<6} {'steps':>6} {'seeds':>5} {'normalized':>16} {'train min':>9}")
     for d in args.datasets:
         for h in args.heads:

@@ -27,10 +27,12 @@ def fmt_machine(m: dict) -> str:
 
 
 def quality_section(q: dict) -> list[str]:
+    commands = sorted({r["command"] for r in q["rows"]})
     out = ["### Quality: Hopper-v5 shared datasets", "",
-           f"`{q['command']}` ({fmt_machine(q['machine'])}). Normalized score (D4RL hopper references) of the last "
-           "model, 10 episodes at target 3600, mean +/- std over seeds; wall time of one training run on one thread.",
-           "", "| dataset | head | steps | seeds | normalized score | mean return | train min |",
+           f"({fmt_machine(q['machine'])}) Normalized score (D4RL hopper references) of the last model, 10 episodes "
+           "at target 3600, mean +/- std over seeds; wall time of one training run on one thread. Produced by:", "",
+           *[f"    {c}" for c in commands], "",
+           "| dataset | head | steps | seeds | normalized score | mean return | train min |",
            "|---|---|---|---|---|---|---|"]
     rows = q["rows"]
     for key in sorted({(r["dataset"], r["head"], r["steps"]) for r in rows}):
