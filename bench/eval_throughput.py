@@ -30,8 +30,12 @@ from seqrl.models.dt import DecisionTransformer, DTConfig, DTPolicy  # noqa: E40
 
 
 def hf_blog_loop(model, env_id: str, episodes: int, target: float, mean, std, scale: float, k: int, seed: int):
-    """The HF blog's evaluation: batch 1, whole K-step window every step, no cache."""
+    """The HF blog's evaluation: batch 1, whole K-step window every step, no cache.
+
+    Episode i is reset with seed + i. Returns (env steps/s, share of time in env.step, steps, returns).
+    """
     env = gym.make(env_id)
+    returns = []
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     steps, env_time, t0 = 0, 0.0, time.perf_counter()
     for ep in range(episodes):
@@ -43,6 +47,7 @@ def hf_blog_loop(model, env_id: str, episodes: int, target: float, mean, std, sc
         timesteps = torch.tensor(0).reshape(1, 1)
         done = False
         t = 0
+        returns.append(0.0)
         while not done:
             actions = torch.cat([actions, torch.zeros((1, act_dim))], dim=0)
             rewards = torch.cat([rewards, torch.zeros(1)])
@@ -67,12 +72,13 @@ def hf_blog_loop(model, env_id: str, episodes: int, target: float, mean, std, sc
             done = term or trunc
             states = torch.cat([states, torch.from_numpy(obs).reshape(1, obs_dim).float()], dim=0)
             rewards[-1] = reward
+            returns[-1] += float(reward)
             target_return = torch.cat([target_return, (target_return[0, -1] - reward / scale).reshape(1, 1)], dim=1)
             t += 1
             timesteps = torch.cat([timesteps, torch.ones((1, 1), dtype=torch.long) * t], dim=1)
             steps += 1
     total = time.perf_counter() - t0
-    return steps / total, env_time / total, steps
+    return steps / total, env_time / total, steps, returns
 
 
 def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
@@ -119,7 +125,7 @@ def main() -> None:
     mean, std = (torch.tensor(x, dtype=torch.float32) for x in (spec.state_mean, spec.state_std))
     target = 3600.0
 
-    hf_rate, hf_env_share, hf_steps = hf_blog_loop(hf, env_id, max(2, episodes // 4), target, mean, std,
+    hf_rate, hf_env_share, hf_steps, _ = hf_blog_loop(hf, env_id, max(2, episodes // 4), target, mean, std,
                                                    model.cfg.return_scale, model.cfg.context_len, seed=0)
     res = rollout(DTPolicy(model, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
     rate = sum(res.lengths) / res.total_seconds
