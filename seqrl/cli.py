@@ -45,6 +45,15 @@ def cmd_train(argv: Sequence[str], prog: str) -> int:
     return 0
 
 
+def planner_options(cfg: RolloutConfig) -> dict[str, Optional[int]]:
+    """TT planner overrides given on the command line (checked >= 1 here; None: the model's setting)."""
+    opts = {"beam_width": cfg.beam_width, "horizon": cfg.horizon, "n_expand": cfg.n_expand}
+    for name, value in opts.items():
+        if value is not None and value < 1:
+            raise SeqrlError(f"--{name.replace('_', '-')} must be >= 1; got {value}")
+    return opts
+
+
 def cmd_eval(argv: Sequence[str], prog: str) -> int:
     parser = OneLineParser(prog=prog, description="Roll a saved model out in its env at one or more target returns.")
     add_dataclass_args(parser, EvalConfig, positional=("model",))
@@ -60,7 +69,7 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
     targets = targets or [model.spec.return_max]
     results = evaluate(model, env_id, targets, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed,
                        env_kwargs=env_kwargs, max_episode_steps=cfg.max_episode_steps, video_dir=cfg.video,
-                       policy_options={"hold_target": cfg.hold_target, "goal": cfg.goal})
+                       policy_options={**planner_options(cfg), "hold_target": cfg.hold_target, "goal": cfg.goal})
     print(format_table(results))
     text = json.dumps(results, indent=2)
     if cfg.json:
@@ -112,7 +121,7 @@ def cmd_sweep(argv: Sequence[str], prog: str) -> int:
 
     model, env_id, env_kwargs = _rollout_setup(cfg)
     rows = sweep(model, env_id, targets, list(cfg.seeds), cfg.episodes, cfg.num_envs, env_kwargs,
-                 cfg.max_episode_steps, {"hold_target": cfg.hold_target})
+                 cfg.max_episode_steps, {**planner_options(cfg), "hold_target": cfg.hold_target})
     if PartialState().is_main_process:
         if not cfg.out and not Path(cfg.model).is_dir():
             raise SeqrlError("--out is required when MODEL is a Hub repo id")

@@ -95,6 +95,12 @@ class RolloutConfig:
     """Override the env's time limit."""
     hold_target: bool = False
     """RvS-R: keep w = target / H constant (the paper's form) instead of decrementing it by rewards."""
+    beam_width: Optional[int] = None
+    """TT: beams kept by the planner (default: the model's saved setting)."""
+    horizon: Optional[int] = None
+    """TT: imagined steps per plan (default: the model's saved setting)."""
+    n_expand: Optional[int] = None
+    """TT: action samples per beam and step (default: the model's saved setting)."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
 

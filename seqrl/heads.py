@@ -13,6 +13,8 @@ from typing import Any
 from seqrl.errors import SeqrlError
 from seqrl.models.dt import DecisionTransformer, DTConfig, DTPolicy
 from seqrl.models.rvs import RvSConfig, RvSModel, RvSPolicy
+from seqrl.models.tt import TrajectoryTransformer, TTConfig
+from seqrl.planning import TTPolicy
 
 
 @dataclass(frozen=True)
@@ -23,15 +25,21 @@ class Head:
     tags: tuple[str, ...]
     settings: dict[str, Any] = field(default_factory=dict)  # config fields this head fixes (not CLI options)
     train_defaults: dict[str, Any] = field(default_factory=dict)  # TrainConfig defaults for this head
+    policy_options: tuple[str, ...] = ()  # `seqrl eval` options its policy takes
 
 
 RVS_TRAIN = {"lr": 1e-3, "batch_size": 1024, "warmup_steps": 0, "weight_decay": 0.0, "grad_clip": 0.0}
+TT_TRAIN = {"lr": 6e-4, "betas": (0.9, 0.95), "weight_decay": 0.1, "grad_clip": 1.0, "batch_size": 256,
+            "warmup_steps": 500, "schedule": "cosine"}  # the TT paper's optimizer (warmup: ~1 epoch there)
 
 HEADS: dict[str, Head] = {
     "dt": Head(DTConfig, DecisionTransformer, DTPolicy, ("decision-transformer",)),
+    "tt": Head(TTConfig, TrajectoryTransformer, TTPolicy, ("trajectory-transformer",), {}, TT_TRAIN,
+               ("beam_width", "horizon", "n_expand")),
     "rvs-r": Head(RvSConfig, RvSModel, RvSPolicy, ("rvs", "reward-conditioned"), {"conditioning": "reward"},
-                  RVS_TRAIN),
-    "rvs-g": Head(RvSConfig, RvSModel, RvSPolicy, ("rvs", "goal-conditioned"), {"conditioning": "goal"}, RVS_TRAIN),
+                  RVS_TRAIN, ("hold_target",)),
+    "rvs-g": Head(RvSConfig, RvSModel, RvSPolicy, ("rvs", "goal-conditioned"), {"conditioning": "goal"}, RVS_TRAIN,
+                  ("goal",)),
     "bc": Head(RvSConfig, RvSModel, RvSPolicy, ("behavior-cloning",), {"conditioning": "none"}, RVS_TRAIN),
 }
 
@@ -58,11 +66,11 @@ def model_config(name: str, **values: Any) -> Any:
 
 
 def make_policy(model: Any, num_envs: int, **options: Any) -> Any:
-    """The rollout policy for a loaded model; options (hold_target, goal) go to heads that take them."""
-    head = get_head(algo_of(model))
+    """The rollout policy for a loaded model; options given (not None/False) must be ones its head takes."""
+    algo = algo_of(model)
+    head = get_head(algo)
     given = {k: v for k, v in options.items() if v not in (None, False)}
-    if head.policy_cls is DTPolicy and given:
-        raise SeqrlError(f"{', '.join('--' + k.replace('_', '-') for k in given)} does not apply to a dt model")
-    if head.policy_cls is DTPolicy:
-        return DTPolicy(model, num_envs)
-    return head.policy_cls(model, num_envs, **options)
+    wrong = [k for k in given if k not in head.policy_options]
+    if wrong:
+        raise SeqrlError(f"{', '.join('--' + k.replace('_', '-') for k in wrong)} does not apply to a {algo} model")
+    return head.policy_cls(model, num_envs, **given)

@@ -155,13 +155,17 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
                               log_with=log_with, project_dir=str(out))
     main = accelerator.is_main_process
 
+    # heads with a value token (TT) get discounted values, with the termination penalty, in their batches
+    flat = FlatEpisodes(data, discount=getattr(model_cfg, "discount", None),
+                        termination_penalty=getattr(model_cfg, "termination_penalty", 0.0))
     torch.manual_seed(cfg.seed)
     model = head.model_cls(model_cfg, spec)
+    if hasattr(model, "fit_tokenizer"):  # TT's bins are fitted on the training data and saved with the weights
+        model.fit_tokenizer(flat)
     torch.manual_seed(cfg.seed + accelerator.process_index)  # dropout differs across processes
     optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr, betas=cfg.betas)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, cfg))
     model, optimizer = accelerator.prepare(model, optimizer)
-    flat = FlatEpisodes(data)
     sampler = WindowSampler(flat, model_cfg.context_len, cfg.batch_size,
                             seed=cfg.seed * 7919 + accelerator.process_index,
                             weights=top_percent_weights(data, cfg.top_percent),

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from seqrl.data.tokenizers import Discretizer
 from seqrl.errors import SeqrlError
@@ -20,8 +21,9 @@ def test_round_trip_within_one_bin(kind):
     rng = np.random.default_rng(0)
     x = np.stack([rng.normal(size=5000), rng.exponential(size=5000), rng.uniform(-1, 1, 5000)], 1)
     d = Discretizer.fit(x, num_bins=100, kind=kind)
-    back = d.decode(d.encode(x))
-    width = np.take_along_axis(np.diff(d.edges, axis=1), d.encode(x).T, axis=1).T
+    tokens = d.encode(x)
+    back = d.decode(tokens).numpy()
+    width = np.take_along_axis(np.diff(d.edges.numpy(), axis=1), tokens.T.numpy(), axis=1).T
     assert (np.abs(back - x) <= width + 1e-9).all()
     assert d.encode(back).tolist() == d.encode(x).tolist()  # decoded values land in their own bin
 
@@ -40,6 +42,15 @@ def test_offsets_and_vocab_and_json(tmp_path):
     e = Discretizer.load(tmp_path / "disc.json")
     x = np.random.default_rng(3).normal(size=(20, 5))
     assert e.encode(x).tolist() == d.encode(x).tolist() and e.kind == "quantile"
+
+
+def test_encode_keeps_leading_shape_and_decodes_column_slices():
+    d = Discretizer.fit(np.random.default_rng(4).normal(size=(200, 4)), num_bins=10, kind="uniform")
+    x = torch.randn(3, 5, 4)
+    tokens = d.encode(x)
+    assert tokens.shape == (3, 5, 4) and tokens.dtype == torch.int64
+    assert torch.equal(tokens.reshape(-1, 4), d.encode(x.reshape(-1, 4)))
+    assert torch.equal(d.decode(tokens[..., 2:], columns=slice(2, None)), d.decode(tokens)[..., 2:])
 
 
 def test_bad_input():

@@ -26,6 +26,23 @@ def flat_returns_to_go(rewards: np.ndarray, ends: np.ndarray) -> np.ndarray:
     return suffix[:-1] - suffix[ends[episode_of]]
 
 
+def flat_discounted_values(rewards: np.ndarray, ends: np.ndarray, discount: float) -> np.ndarray:
+    """The Trajectory Transformer's value: V_t = sum_{t' > t} discount^(t' - t - 1) r_t' (from the NEXT step on).
+
+    rewards: [N] flat rewards of episodes laid end to end; ends: [E] exclusive episode ends. The last
+    step of each episode has value 0. Returns [N] float64.
+    """
+    r = np.asarray(rewards, dtype=np.float64)
+    out = np.zeros(len(r))
+    is_last = np.zeros(len(r), dtype=bool)
+    is_last[np.asarray(ends) - 1] = True
+    v = 0.0
+    for i in range(len(r) - 1, -1, -1):  # one backward pass; the recursion has no closed vector form
+        v = 0.0 if is_last[i] else r[i + 1] + discount * v
+        out[i] = v
+    return out
+
+
 def decrement_target(target: np.ndarray, reward: np.ndarray) -> np.ndarray:
     """The return still to collect after receiving `reward`: R_{t+1} = R_t - r_t.  [N] -> [N]."""
     return np.asarray(target, dtype=np.float64) - np.asarray(reward, dtype=np.float64)

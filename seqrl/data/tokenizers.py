@@ -3,7 +3,8 @@
 Uniform bins split [min, max] evenly; quantile bins hold equal shares of the data (the TT paper compares
 both). Tokens of column j live at offset j * N in one shared vocabulary. Decoding returns the bin's
 centre (uniform) or the mean of the fitted data inside the bin (quantile), so a round trip is off by at
-most one bin width. Saved as JSON: no pickle.
+most one bin width. Fitted with numpy, applied with torch (on any device, inside a model's forward);
+the TT model keeps edges and centres as buffers in its safetensors. Also saved as JSON: no pickle.
 """
 
 from __future__ import annotations
@@ -13,14 +14,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from seqrl.errors import SeqrlError
 
 
 @dataclass
 class Discretizer:
-    edges: np.ndarray  # [D, N + 1] bin edges per column (increasing)
-    centres: np.ndarray  # [D, N] value each bin decodes to
+    edges: torch.Tensor  # [D, N + 1] float64 bin edges per column (increasing)
+    centres: torch.Tensor  # [D, N] float64 value each bin decodes to
     kind: str  # "uniform" or "quantile"
 
     @property
@@ -37,8 +39,8 @@ class Discretizer:
 
     @classmethod
     def fit(cls, data: np.ndarray, num_bins: int = 100, kind: str = "uniform") -> "Discretizer":
-        """data: [N, D] -> per-column bins."""
-        data = np.asarray(data, dtype=np.float64)
+        """data: [N, D] (numpy or torch) -> per-column bins."""
+        data = np.asarray(torch.as_tensor(data).double().cpu() if torch.is_tensor(data) else data, dtype=np.float64)
         if data.ndim != 2 or len(data) == 0:
             raise SeqrlError(f"discretizer needs a non-empty [N, D] array; got shape {data.shape}")
         if num_bins < 1:
@@ -51,7 +53,7 @@ class Discretizer:
         elif kind == "quantile":
             edges = np.quantile(data, np.linspace(0, 1, num_bins + 1), axis=0).T
             edges = np.maximum.accumulate(edges + np.arange(num_bins + 1) * 1e-9, axis=1)  # strictly increasing
-            tokens = cls._bin(data, edges)
+            tokens = cls(torch.from_numpy(edges), torch.zeros(edges.shape[0], num_bins), kind).encode(data).numpy()
             centres = 0.5 * (edges[:, 1:] + edges[:, :-1])
             for j in range(data.shape[1]):
                 counts = np.bincount(tokens[:, j], minlength=num_bins)
@@ -59,35 +61,34 @@ class Discretizer:
                 centres[j] = np.where(counts > 0, sums / np.maximum(counts, 1), centres[j])
         else:
             raise SeqrlError(f"discretization must be uniform or quantile; got {kind!r}")
-        return cls(edges, centres, kind)
+        return cls(torch.from_numpy(edges), torch.from_numpy(centres), kind)
 
-    @staticmethod
-    def _bin(x: np.ndarray, edges: np.ndarray) -> np.ndarray:
-        n = edges.shape[1] - 1
-        out = np.empty(x.shape, dtype=np.int64)
-        for j in range(x.shape[1]):
-            out[:, j] = np.clip(np.searchsorted(edges[j], x[:, j], side="right") - 1, 0, n - 1)
-        return out
+    def encode(self, x: np.ndarray | torch.Tensor, columns: slice = slice(None)) -> torch.Tensor:
+        """[..., d] values of `columns` (default: all D) -> [..., d] int64 bin indices in [0, N)
+        (values outside the fitted range clip to the end bins)."""
+        inner = self.edges[columns, 1:-1].contiguous()  # [d, N - 1]: bin b holds inner[b - 1] <= x < inner[b]
+        x = torch.as_tensor(x, dtype=self.edges.dtype, device=self.edges.device)
+        flat = x.reshape(-1, inner.shape[0]).T.contiguous()  # [d, M]
+        return torch.searchsorted(inner, flat, right=True).T.reshape(x.shape)
 
-    def encode(self, x: np.ndarray) -> np.ndarray:
-        """[N, D] values -> [N, D] bin indices in [0, N) (values outside the fitted range clip)."""
-        return self._bin(np.asarray(x, dtype=np.float64).reshape(-1, self.num_columns), self.edges)
+    def decode(self, tokens: np.ndarray | torch.Tensor, columns: slice = slice(None)) -> torch.Tensor:
+        """[..., d] bin indices of `columns` (default: all D) -> [..., d] float64 values."""
+        tokens = torch.as_tensor(tokens, device=self.centres.device)
+        centres = self.centres[columns]  # [d, N]
+        cols = torch.arange(centres.shape[0], device=tokens.device).expand(tokens.shape)
+        return centres[cols, tokens]
 
-    def decode(self, tokens: np.ndarray) -> np.ndarray:
-        """[N, D] bin indices -> [N, D] values."""
-        tokens = np.asarray(tokens)
-        return self.centres[np.arange(self.num_columns)[None], tokens]
-
-    def offsets(self) -> np.ndarray:
+    def offsets(self) -> torch.Tensor:
         """[D] vocabulary offset of each column: column j's bin b is token j * N + b."""
-        return np.arange(self.num_columns) * self.num_bins
+        return torch.arange(self.num_columns) * self.num_bins
 
     def to_dict(self) -> dict:
         return {"kind": self.kind, "edges": self.edges.tolist(), "centres": self.centres.tolist()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Discretizer":
-        return cls(np.asarray(d["edges"]), np.asarray(d["centres"]), d["kind"])
+        return cls(torch.tensor(d["edges"], dtype=torch.float64), torch.tensor(d["centres"], dtype=torch.float64),
+                   d["kind"])
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict()))

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from seqrl.data.episodes import Episodes
-from seqrl.data.targets import flat_returns_to_go, hindsight_goal_indices
+from seqrl.data.targets import flat_discounted_values, flat_returns_to_go, hindsight_goal_indices
 
 
 @dataclass
@@ -31,6 +31,8 @@ class Batch:
     attention_mask: torch.Tensor  # [B, K] int64, 1 = valid
     goals: Optional[torch.Tensor] = None  # [B, goal_dim] hindsight goal (RvS-G): a future step's achieved goal, or
     #                                      its whole observation where the data has no goals; None otherwise
+    values: Optional[torch.Tensor] = None  # [B, K] float32 discounted value of the steps after each step (TT),
+    #                                       with the termination penalty in the rewards; None otherwise
 
     def to(self, device: torch.device | str) -> "Batch":
         return Batch(**{f.name: None if getattr(self, f.name) is None else getattr(self, f.name).to(device)
@@ -38,9 +40,13 @@ class Batch:
 
 
 class FlatEpisodes:
-    """All episodes laid end to end as tensors, with per-step episode bounds."""
+    """All episodes laid end to end as tensors, with per-step episode bounds.
 
-    def __init__(self, data: Episodes):
+    With a `discount`, also each step's discounted value (TT's value token), computed from rewards in
+    which a terminating step gets `termination_penalty` added.
+    """
+
+    def __init__(self, data: Episodes, discount: Optional[float] = None, termination_penalty: float = 0.0):
         eps = data.episodes
         lengths = np.array([len(e["rewards"]) for e in eps], dtype=np.int64)
         self.ends = np.cumsum(lengths)  # [E] exclusive
@@ -54,6 +60,9 @@ class FlatEpisodes:
         rtg = cat("returns_to_go") if "returns_to_go" in eps[0] else flat_returns_to_go(rewards, self.ends)
         self.returns_to_go = torch.from_numpy(rtg.astype(np.float32))  # [N] relabelled where the data says so
         self.terminations = torch.from_numpy(cat("terminations").astype(bool))  # [N]
+        self.termination_penalty = termination_penalty
+        self.values = None if discount is None else torch.from_numpy(flat_discounted_values(
+            rewards + termination_penalty * self.terminations.numpy(), self.ends, discount).astype(np.float32))  # [N]
         episode_of = np.repeat(np.arange(len(eps)), lengths)
         self.episode_start = torch.from_numpy(self.starts[episode_of])  # [N] flat index of the step's episode start
         self.episode_end = torch.from_numpy(self.ends[episode_of])  # [N] exclusive end of the step's episode
@@ -85,6 +94,7 @@ class FlatEpisodes:
             timesteps=self.timesteps[idx] * valid,
             terminations=self.terminations[idx] & valid,
             attention_mask=valid.to(torch.int64),
+            values=None if self.values is None else self.values[idx] * m,
         )
 
 

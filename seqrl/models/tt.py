@@ -1,0 +1,184 @@
+"""Trajectory Transformer (Janner et al., 2021): a GPT over discretized transition tokens.
+
+Each step t becomes D = obs_dim + act_dim + 2 tokens: every observation dimension, every action
+dimension, the reward (plus the termination penalty on a terminating step) and the value
+V_t = sum_{t' > t} discount^(t'-t-1) r_t', each binned per column (`seqrl.data.tokenizers`). Column j's
+bins have their own embeddings; the output layer is one linear map per predicted column, so the logits
+of a position are the N bins of the column that comes next. As in the paper's code, value tokens are
+never attended to as keys (the planner fills them with a placeholder in the real context).
+
+Planning (beam search) lives beside the model in `seqrl.planning`; this module only runs the GPT.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from seqrl.data.spec import DataSpec
+from seqrl.data.tokenizers import Discretizer
+from seqrl.data.windows import Batch, FlatEpisodes
+from seqrl.errors import SeqrlError
+from seqrl.models.backbone import gpt2_backbone, gpt2_init
+from seqrl.models.dt import HeadOutput
+
+
+@dataclass(frozen=True)
+class TTConfig:
+    """Trajectory Transformer hyperparameters and its planner's defaults (the paper's gym settings)."""
+
+    embed_dim: int = 128
+    """Width of the token embeddings and of the transformer."""
+    n_layer: int = 4
+    """Number of GPT-2 blocks."""
+    n_head: int = 4
+    """Attention heads per block."""
+    dropout: float = 0.1
+    """Dropout on embeddings, attention and residuals."""
+    context_len: int = 10
+    """Transitions per training sequence (D tokens each)."""
+    num_bins: int = 100
+    """Bins per column (state, action, reward and value dimensions)."""
+    discretization: str = "quantile"
+    """Binning: quantile (the paper code's default) or uniform."""
+    discount: float = 0.99
+    """Discount of the value token."""
+    termination_penalty: float = -100.0
+    """Added to the reward of a terminating step (0: none; the paper's code replaces that reward by -100)."""
+    action_weight: float = 5.0
+    """Cross-entropy weight of action tokens."""
+    reward_weight: float = 1.0
+    """Cross-entropy weight of reward tokens."""
+    value_weight: float = 1.0
+    """Cross-entropy weight of value tokens."""
+    beam_width: int = 128
+    """Planner: beams kept after each imagined step."""
+    horizon: int = 15
+    """Planner: imagined steps per plan."""
+    n_expand: int = 2
+    """Planner: action samples per beam and step."""
+    plan_context: int = 5
+    """Planner: real transitions kept as context; the model sees at most plan_context * D - 1 tokens."""
+    k_obs: int = 1
+    """Planner: observation tokens drawn from the top-k bins (1: greedy)."""
+    k_act: int = 0
+    """Planner: action tokens drawn from the top-k bins (0: no top-k filter)."""
+    cdf_act: float = 0.6
+    """Planner: drop the least likely action bins that together hold this much probability (0: none)."""
+
+    def __post_init__(self) -> None:
+        if self.embed_dim < 1 or self.n_head < 1 or self.embed_dim % self.n_head:
+            raise SeqrlError(f"--embed-dim ({self.embed_dim}) must be a positive multiple of --n-head ({self.n_head})")
+        for name in ("n_layer", "context_len", "num_bins", "beam_width", "horizon", "n_expand", "plan_context",
+                     "k_obs"):
+            if getattr(self, name) < 1:
+                raise SeqrlError(f"--{name.replace('_', '-')} must be >= 1; got {getattr(self, name)}")
+        if self.plan_context > self.context_len:
+            raise SeqrlError(f"--plan-context ({self.plan_context}) cannot exceed --context-len ({self.context_len})")
+        if self.discretization not in ("quantile", "uniform"):
+            raise SeqrlError(f"--discretization must be quantile or uniform; got {self.discretization!r}")
+        if not 0 <= self.dropout < 1 or not 0 <= self.cdf_act < 1 or not 0 < self.discount <= 1:
+            raise SeqrlError("--dropout and --cdf-act must lie in [0, 1), --discount in (0, 1]")
+        if self.k_act < 0 or min(self.action_weight, self.reward_weight, self.value_weight) < 0:
+            raise SeqrlError("--k-act and the loss weights must be >= 0")
+
+
+class TrajectoryTransformer(nn.Module):
+    def __init__(self, cfg: TTConfig, spec: DataSpec):
+        super().__init__()
+        if spec.discrete:
+            raise SeqrlError("--algo tt needs continuous actions (the data has discrete ones)")
+        self.cfg, self.spec = cfg, spec
+        d, n, h = self.transition_dim, cfg.num_bins, cfg.embed_dim
+        # the discretizer, fitted on the training data by fit_tokenizer() and saved with the weights
+        self.register_buffer("bin_edges", torch.zeros(d, n + 1, dtype=torch.float64))
+        self.register_buffer("bin_centres", torch.zeros(d, n, dtype=torch.float64))
+        self.embed_token = nn.Embedding(d * n, h)  # column j's bin b is row j * N + b
+        self.head = nn.Parameter(torch.empty(d, h, n))  # [D, H, N]: one output layer per predicted column
+        gpt2_init(self.embed_token)
+        nn.init.normal_(self.head, std=0.02)
+        self.gpt = gpt2_backbone(h, cfg.n_layer, cfg.n_head, cfg.dropout, "gelu", cfg.context_len * d)
+        w = torch.ones(d)
+        w[spec.obs_dim:spec.obs_dim + spec.act_dim] = cfg.action_weight
+        w[-2], w[-1] = cfg.reward_weight, cfg.value_weight
+        self.register_buffer("column_weights", w, persistent=False)  # [D] loss weight of each target column
+
+    @property
+    def transition_dim(self) -> int:
+        return self.spec.obs_dim + self.spec.act_dim + 2
+
+    @property
+    def discretizer(self) -> Discretizer:
+        return Discretizer(self.bin_edges, self.bin_centres, self.cfg.discretization)
+
+    def fit_tokenizer(self, flat: FlatEpisodes) -> None:
+        """Fit the per-column bins on every transition of the training data."""
+        joined = torch.cat([flat.observations, flat.actions, self._rewards(flat.rewards, flat.terminations)[:, None],
+                            flat.values[:, None]], dim=1)
+        disc = Discretizer.fit(joined, self.cfg.num_bins, self.cfg.discretization)
+        self.bin_edges.copy_(disc.edges)
+        self.bin_centres.copy_(disc.centres)
+
+    def _rewards(self, rewards: torch.Tensor, terminations: torch.Tensor) -> torch.Tensor:
+        return rewards + self.cfg.termination_penalty * terminations.to(rewards.dtype)
+
+    def tokenize(self, batch: Batch) -> torch.Tensor:
+        """Batch windows -> [B, K * D] bin indices (transition-major: obs, action, reward, value)."""
+        joined = torch.cat([batch.observations, batch.actions, self._rewards(batch.rewards, batch.terminations)[..., None],
+                            batch.values[..., None]], dim=-1)  # [B, K, D]
+        return self.discretizer.encode(joined).reshape(joined.shape[0], -1)
+
+    # ---------------------------------------------------------------- the GPT
+
+    def attention_mask(self, q_index: torch.Tensor, k_index: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
+        """Boolean [R, 1, Lq, Lk] (True = may attend): causal, valid keys only, never a value token.
+
+        q_index [Lq], k_index [Lk]: sequence positions (column = index % D); key_valid: [R, Lk] bool.
+        A query with no key left (left padding) attends to itself only, so attention stays finite.
+        """
+        d = self.transition_dim
+        allowed = (k_index[None, :] <= q_index[:, None]) & (k_index % d != d - 1)[None, :]  # [Lq, Lk]
+        allowed = allowed[None] & key_valid[:, None, :]  # [R, Lq, Lk]
+        alone = ~allowed.any(-1, keepdim=True) & (k_index[None, None, :] == q_index[None, :, None])
+        return (allowed | alone)[:, None]
+
+    def logits(
+        self,
+        tokens: torch.Tensor,  # [R, L] bin indices at sequence positions start .. start + L - 1
+        start: int,  # sequence position of tokens[:, 0]; a position's column is position % D
+        positions: torch.Tensor,  # [R, L] int64 position-embedding index of each token
+        mask: torch.Tensor,  # [R, 1, L, Lk] bool from attention_mask() (Lk = L, or past + L with a cache)
+        cache: Optional[Any] = None,  # transformers DynamicCache holding the keys/values of earlier positions
+    ) -> torch.Tensor:
+        """Next-token logits over the N bins of the column each position predicts.  -> [R, L, N]"""
+        d, n = self.transition_dim, self.cfg.num_bins
+        cols = (torch.arange(start, start + tokens.shape[1], device=tokens.device)) % d  # [L]
+        x = self.embed_token(tokens + cols * n)  # [R, L, H]
+        out = self.gpt(inputs_embeds=x, attention_mask=mask, position_ids=positions, cache=cache,
+                       use_cache=cache is not None).last_hidden_state  # [R, L, H]
+        w = self.head[(cols + 1) % d]  # [L, H, N]
+        return torch.bmm(out.transpose(0, 1), w.to(out.dtype)).transpose(0, 1)  # [R, L, N]
+
+    def forward(self, batch: Batch) -> HeadOutput:
+        """Weighted next-token cross-entropy over the valid tokens of the windows."""
+        d = self.transition_dim
+        tokens = self.tokenize(batch)  # [B, K*D]
+        valid = batch.attention_mask.bool().repeat_interleave(d, dim=1)  # [B, K*D]
+        inp, target = tokens[:, :-1], tokens[:, 1:]
+        index = torch.arange(inp.shape[1], device=inp.device)
+        first = (~valid).sum(1, keepdim=True)  # [B, 1] left padding (whole transitions)
+        positions = (index[None] - first).clamp(min=0)
+        logits = self.logits(inp, 0, positions, self.attention_mask(index, index, valid[:, :-1]))
+        ce = F.cross_entropy(logits.float().reshape(-1, self.cfg.num_bins), target.reshape(-1), reduction="none")
+        m = (valid[:, 1:] & valid[:, :-1]).reshape(-1).float()
+        w = self.column_weights[(index + 1) % d].repeat(len(tokens)) * m
+        loss = (ce * w).sum() / m.sum().clamp(min=1)
+        cols = ((index + 1) % d).repeat(len(tokens))
+        act = (cols >= self.spec.obs_dim) & (cols < self.spec.obs_dim + self.spec.act_dim)
+        metrics = {"action_ce": (ce * m * act).sum().detach() / (m * act).sum().clamp(min=1),
+                   "value_ce": (ce * m * (cols == d - 1)).sum().detach() / (m * (cols == d - 1)).sum().clamp(min=1)}
+        return HeadOutput(loss=loss, metrics=metrics)
