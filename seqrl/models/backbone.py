@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 from torch import nn
 from transformers import GPT2Config, GPT2Model
@@ -9,18 +11,19 @@ from transformers.utils import logging as hf_logging
 
 
 def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, activation: str,
-                  n_positions: int) -> GPT2Model:
+                  n_positions: int, attn_dropout: Optional[float] = None) -> GPT2Model:
     """GPT-2 blocks as the DT paper and Hugging Face use them (inner size 4x embed).
 
-    Token order is carried by the causal mask and the head's own timestep embedding: callers pass
-    position_ids of zeros, so GPT-2's learned position table reduces to one learned bias vector.
+    DT carries token order in the causal mask and its own timestep embedding: it passes position_ids
+    of zeros, so GPT-2's learned position table reduces to one learned bias vector; TT passes real
+    positions. attn_dropout defaults to dropout.
     """
     verbosity = hf_logging.get_verbosity()
     hf_logging.set_verbosity_error()  # vocab_size=1 makes GPT2Config warn about its default bos/eos ids
     try:
         cfg = GPT2Config(vocab_size=1, n_positions=n_positions, n_embd=embed_dim, n_layer=n_layer, n_head=n_head,
                          n_inner=4 * embed_dim, activation_function=activation, resid_pdrop=dropout,
-                         embd_pdrop=dropout, attn_pdrop=dropout, bos_token_id=None, eos_token_id=None,
+                         embd_pdrop=dropout, attn_pdrop=dropout if attn_dropout is None else attn_dropout, bos_token_id=None, eos_token_id=None,
                          use_cache=False)
         cfg._attn_implementation = "sdpa"
         gpt = GPT2Model(cfg)

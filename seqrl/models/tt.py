@@ -38,7 +38,9 @@ class TTConfig:
     n_head: int = 4
     """Attention heads per block."""
     dropout: float = 0.1
-    """Dropout on embeddings, attention and residuals."""
+    """Dropout on embeddings and residuals."""
+    attn_dropout: float = 0.1
+    """Dropout on attention probabilities (0 lets CPU attention run fused: about 2x faster training)."""
     context_len: int = 10
     """Transitions per training sequence (D tokens each)."""
     num_bins: int = 100
@@ -81,8 +83,9 @@ class TTConfig:
             raise SeqrlError(f"--plan-context ({self.plan_context}) cannot exceed --context-len ({self.context_len})")
         if self.discretization not in ("quantile", "uniform"):
             raise SeqrlError(f"--discretization must be quantile or uniform; got {self.discretization!r}")
-        if not 0 <= self.dropout < 1 or not 0 <= self.cdf_act < 1 or not 0 < self.discount <= 1:
-            raise SeqrlError("--dropout and --cdf-act must lie in [0, 1), --discount in (0, 1]")
+        if not (0 <= self.dropout < 1 and 0 <= self.attn_dropout < 1 and 0 <= self.cdf_act < 1
+                and 0 < self.discount <= 1):
+            raise SeqrlError("--dropout, --attn-dropout and --cdf-act must lie in [0, 1), --discount in (0, 1]")
         if self.k_act < 0 or min(self.action_weight, self.reward_weight, self.value_weight) < 0:
             raise SeqrlError("--k-act and the loss weights must be >= 0")
 
@@ -101,7 +104,8 @@ class TrajectoryTransformer(nn.Module):
         self.head = nn.Parameter(torch.empty(d, h, n))  # [D, H, N]: one output layer per predicted column
         gpt2_init(self.embed_token)
         nn.init.normal_(self.head, std=0.02)
-        self.gpt = gpt2_backbone(h, cfg.n_layer, cfg.n_head, cfg.dropout, "gelu", cfg.context_len * d)
+        self.gpt = gpt2_backbone(h, cfg.n_layer, cfg.n_head, cfg.dropout, "gelu", cfg.context_len * d,
+                                 cfg.attn_dropout)
         w = torch.ones(d)
         w[spec.obs_dim:spec.obs_dim + spec.act_dim] = cfg.action_weight
         w[-2], w[-1] = cfg.reward_weight, cfg.value_weight
