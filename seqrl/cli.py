@@ -46,12 +46,9 @@ def cmd_train(argv: Sequence[str], prog: str) -> int:
 
 
 def planner_options(cfg: RolloutConfig) -> dict[str, Optional[int]]:
-    """TT planner overrides given on the command line (checked >= 1 here; None: the model's setting)."""
-    opts = {"beam_width": cfg.beam_width, "horizon": cfg.horizon, "n_expand": cfg.n_expand}
-    for name, value in opts.items():
-        if value is not None and value < 1:
-            raise SeqrlError(f"--{name.replace('_', '-')} must be >= 1; got {value}")
-    return opts
+    """TT planner overrides given on the command line (None: the model's setting)."""
+    return {"beam_width": cfg.beam_width, "horizon": cfg.horizon, "n_expand": cfg.n_expand,
+            "plan_context": cfg.plan_context, "plan_window": cfg.plan_window}  # checked by the TT policy
 
 
 def cmd_eval(argv: Sequence[str], prog: str) -> int:

@@ -101,6 +101,10 @@ class RolloutConfig:
     """TT: imagined steps per plan (default: the model's saved setting)."""
     n_expand: Optional[int] = None
     """TT: action samples per beam and step (default: the model's saved setting)."""
+    plan_context: Optional[int] = None
+    """TT: previous real transitions kept as context (default: the model's saved setting)."""
+    plan_window: Optional[int] = None
+    """TT: transitions the model sees while planning (default: the model's saved setting)."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
 

@@ -35,7 +35,7 @@ TT_TRAIN = {"lr": 6e-4, "betas": (0.9, 0.95), "weight_decay": 0.1, "grad_clip": 
 HEADS: dict[str, Head] = {
     "dt": Head(DTConfig, DecisionTransformer, DTPolicy, ("decision-transformer",)),
     "tt": Head(TTConfig, TrajectoryTransformer, TTPolicy, ("trajectory-transformer",), {}, TT_TRAIN,
-               ("beam_width", "horizon", "n_expand")),
+               ("beam_width", "horizon", "n_expand", "plan_context", "plan_window")),
     "rvs-r": Head(RvSConfig, RvSModel, RvSPolicy, ("rvs", "reward-conditioned"), {"conditioning": "reward"},
                   RVS_TRAIN, ("hold_target",)),
     "rvs-g": Head(RvSConfig, RvSModel, RvSPolicy, ("rvs", "goal-conditioned"), {"conditioning": "goal"}, RVS_TRAIN,
@@ -69,7 +69,7 @@ def make_policy(model: Any, num_envs: int, **options: Any) -> Any:
     """The rollout policy for a loaded model; options given (not None/False) must be ones its head takes."""
     algo = algo_of(model)
     head = get_head(algo)
-    given = {k: v for k, v in options.items() if v not in (None, False)}
+    given = {k: v for k, v in options.items() if v is not None and v is not False}  # 0 is a value
     wrong = [k for k in given if k not in head.policy_options]
     if wrong:
         raise SeqrlError(f"{', '.join('--' + k.replace('_', '-') for k in wrong)} does not apply to a {algo} model")

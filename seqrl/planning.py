@@ -7,10 +7,12 @@ sum_t discount^t r_t + discount^(t+1) V_t, keep the best `beam_width` per env, a
 observation (top-`k_obs` tokens). The plan of the best beam is returned; its first action is taken.
 
 All beams of all envs run in one batched forward per token. The model sees a window of at most
-plan_context * D - 1 tokens, cropped by whole transitions as the sequence grows (the paper's rule).
+plan_window * D - 1 tokens, cropped by whole transitions as the sequence grows (the paper's rule).
 `TokenWindow` runs it with a key/value cache: it feeds only the new token while the window start stays
 put and recomputes the window in one batched pass when it moves, so the cached path computes exactly
-what the uncached one (`use_cache=False`, the whole window every token) computes.
+what the uncached one (`use_cache=False`: the transformers forward over the whole window every token)
+computes. With the paper's window (5 transitions) the window moves once per imagined transition, which
+bounds the cache's gain to about D * window / (window + D) (~13x for Hopper).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 import torch
 
 from seqrl.data.collect import EpisodeSeeded
-from seqrl.models.tt import TrajectoryTransformer
+from seqrl.models.tt import KVBuffer, TrajectoryTransformer
 
 
 @dataclass(frozen=True)
@@ -34,6 +36,7 @@ class PlanSettings:
     horizon: int
     n_expand: int
     plan_context: int
+    plan_window: int
     k_obs: int
     k_act: int
     cdf_act: float
@@ -41,9 +44,11 @@ class PlanSettings:
 
     @classmethod
     def of(cls, model: TrajectoryTransformer, **overrides: Optional[int]) -> "PlanSettings":
+        """The model's saved settings with the given (not None) overrides, validated like the config."""
         cfg = model.cfg
-        base = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cls)}
-        return cls(**{**base, **{k: v for k, v in overrides.items() if v is not None}})
+        given = {k: v for k, v in overrides.items() if v is not None}
+        checked = dataclasses.replace(cfg, **given)  # raises SeqrlError on a bad override; cfg is not changed
+        return cls(**{f.name: getattr(checked, f.name) for f in dataclasses.fields(cls)})
 
 
 class TokenWindow:
@@ -55,10 +60,9 @@ class TokenWindow:
         self.model, self.max_block, self.use_cache = model, max_block, use_cache
         self.tokens = tokens  # [R, T] left-padded; position i has column i % D
         self.first = first  # [R] position of each row's first real token (a multiple of D)
-        self.cache = None
-        self.starts: Optional[torch.Tensor] = None  # [R] window start of the cached computation
+        self.kv: Optional[KVBuffer] = None
+        self.starts: Optional[torch.Tensor] = None  # [R] window starts of the cached computation
         self.lo = 0  # first position held in the cache
-        self.done = 0  # positions < done are in the cache
 
     def window_starts(self) -> torch.Tensor:
         """[R] the paper's crop: drop whole transitions until at most max_block tokens remain."""
@@ -68,21 +72,23 @@ class TokenWindow:
 
     def next_logits(self) -> torch.Tensor:
         """Logits over the bins of the next position's column.  -> [R, N]"""
-        from transformers import DynamicCache
-
         t = self.tokens.shape[1]
         starts = self.window_starts()
-        fresh = not self.use_cache or self.cache is None or not torch.equal(starts, self.starts)
-        lo = int(starts.min()) if fresh else self.lo
-        q0 = lo if fresh else self.done
-        keys = torch.arange(lo, t, device=self.tokens.device)
-        queries = keys[q0 - lo:]
-        if fresh:
-            self.cache = DynamicCache() if self.use_cache else None
-        mask = self.model.attention_mask(queries, keys, keys[None] >= starts[:, None])
-        positions = (queries[None] - starts[:, None]).clamp(min=0)
-        logits = self.model.logits(self.tokens[:, q0:], q0, positions, mask, self.cache)
-        self.starts, self.lo, self.done = starts, lo, t
+        if self.kv is None or not torch.equal(starts, self.starts):  # (re)compute the whole window
+            self.lo, self.starts = int(starts.min()), starts
+            keys = torch.arange(self.lo, t, device=self.tokens.device)
+            mask = self.model.attention_mask(keys, keys, keys[None] >= starts[:, None])
+            positions = (keys[None] - starts[:, None]).clamp(min=0)
+            if not self.use_cache:
+                return self.model.logits(self.tokens[:, self.lo:], self.lo, positions, mask)[:, -1].float()
+            self.kv = KVBuffer(self.model, len(self.tokens), self.max_block, self.tokens.device)
+            q0 = self.lo
+        else:  # feed only the positions after the cached ones
+            q0 = self.lo + self.kv.length
+            keys = torch.arange(self.lo, t, device=self.tokens.device)
+            mask = self.model.attention_mask(keys[q0 - self.lo:], keys, keys[None] >= starts[:, None])
+            positions = keys[None, q0 - self.lo:] - starts[:, None]
+        logits = self.model.cached_logits(self.tokens[:, q0:], q0, positions, mask, self.kv)
         return logits[:, -1].float()
 
     def append(self, token: torch.Tensor) -> None:
@@ -94,8 +100,8 @@ class TokenWindow:
         self.tokens, self.first = self.tokens[rows], self.first[rows]
         if self.starts is not None:
             self.starts = self.starts[rows]
-        if self.cache is not None:
-            self.cache.reorder_cache(rows)
+        if self.kv is not None:
+            self.kv.select(rows)
 
 
 def filter_bins(logits: torch.Tensor, k: int = 0, cdf: float = 0.0) -> torch.Tensor:
@@ -133,7 +139,7 @@ def beam_plan(model: TrajectoryTransformer, prefix: torch.Tensor, first: torch.T
     e, w, n, h = len(prefix), settings.beam_width, settings.n_expand, settings.horizon
     device = prefix.device
     centres = model.bin_centres.float()
-    win = TokenWindow(model, prefix, first, settings.plan_context * d - 1, use_cache)
+    win = TokenWindow(model, prefix, first, settings.plan_window * d - 1, use_cache)
     t0 = prefix.shape[1]
     logits = win.next_logits()  # [E, N], computed once per env, then copied into its beams
     rows = torch.arange(e, device=device).repeat_interleave(w)
@@ -184,11 +190,12 @@ class TTPolicy(EpisodeSeeded):
     """
 
     def __init__(self, model: TrajectoryTransformer, num_envs: int, beam_width: Optional[int] = None,
-                 horizon: Optional[int] = None, n_expand: Optional[int] = None, use_cache: bool = True,
-                 seed: int = 0):
+                 horizon: Optional[int] = None, n_expand: Optional[int] = None, plan_context: Optional[int] = None,
+                 plan_window: Optional[int] = None, use_cache: bool = True, seed: int = 0):
         super().__init__(seed)
         self.model = model.eval()
-        self.settings = PlanSettings.of(model, beam_width=beam_width, horizon=horizon, n_expand=n_expand)
+        self.settings = PlanSettings.of(model, beam_width=beam_width, horizon=horizon, n_expand=n_expand,
+                                        plan_context=plan_context, plan_window=plan_window)
         self.use_cache = use_cache
         spec = model.spec
         self.context: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]  # per slot: [D] token rows
@@ -214,7 +221,8 @@ class TTPolicy(EpisodeSeeded):
                 step = np.concatenate([self.prev_obs[slot], self.prev_action[slot], [last_reward[i]]])
                 tokens = torch.cat([disc.encode(step, slice(0, d - 1)), torch.tensor([model.cfg.num_bins - 1],
                                                                                      device=device)])
-                self.context[slot] = (self.context[slot] + [tokens])[-self.settings.plan_context:]
+                ctx = self.context[slot] + [tokens]
+                self.context[slot] = ctx[max(0, len(ctx) - self.settings.plan_context):]
         n_ctx = max(len(self.context[int(s)]) for s in slots)
         obs_tokens = disc.encode(obs, slice(0, o))  # [M, obs_dim]
         prefix = torch.zeros(len(slots), n_ctx * d + o, dtype=torch.int64, device=device)

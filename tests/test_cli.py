@@ -84,6 +84,8 @@ def test_resume_cli_continues(trained, tmp_path):
     (["train", "--dataset", "x.hdf5", "--dropout", "1.5"], "--dropout must be in [0, 1)"),
     (["train", "--algo", "bc", "--dataset", "x.hdf5", "--hidden-dim", "0"], "--hidden-dim must be >= 1"),
     (["diagnose", "--env", "seqrl/Gamble-v0", "--relabel", "magic", "--out", "/tmp/seqrl-never"], "--relabel takes"),
+    (["train", "--algo", "tt", "--dataset", "x.hdf5", "--plan-window", "20"], "cannot exceed --context-len"),
+    (["train", "--algo", "tt", "--dataset", "x.hdf5", "--discretization", "log"], "quantile or uniform"),
     (["diagnose", "--env", "seqrl/Gamble-v0", "--env-kwargs", '{"arms": [[[0.5, 1]]]}', "--out", "/tmp/seqrl-never"],
      "sum to 1"),
 ])
@@ -93,6 +95,25 @@ def test_errors_are_one_line(args, message):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_trajectory_transformer_trains_and_plans_from_the_cli(reacher_data, tmp_path):
+    out = tmp_path / "tt"
+    r = seqrl("train", "--algo", "tt", "--dataset", str(reacher_data), "--out", str(out), "--steps", "3",
+              "--embed-dim", "16", "--n-layer", "1", "--n-head", "2", "--context-len", "3", "--plan-window", "3",
+              "--plan-context", "1", "--num-bins", "8", "--batch-size", "8", "--threads", "1")
+    assert r.returncode == 0, r.stderr
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["algo"] == "tt" and cfg["model"]["beam_width"] == 128
+    r = seqrl("eval", str(out), "--episodes", "2", "--num-envs", "2", "--max-episode-steps", "5", "--beam-width", "3",
+              "--horizon", "2", "--json", str(tmp_path / "e.json"), "--threads", "1")
+    assert r.returncode == 0, r.stderr
+    (res,) = json.loads((tmp_path / "e.json").read_text())
+    assert res["episodes"] == 2 and all(n == 5 for n in res["lengths"])
+    r = seqrl("eval", str(out), "--episodes", "1", "--plan-window", "9")  # beyond the trained context
+    assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "--plan-window" in r.stderr
+    r = seqrl("eval", str(out), "--episodes", "1", "--hold-target")
+    assert r.returncode != 0 and "does not apply to a tt model" in r.stderr
 
 
 def test_bad_data_is_one_line_and_writes_nothing(tmp_path):

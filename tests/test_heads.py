@@ -13,7 +13,9 @@ from seqrl.models.rvs import RvSPolicy
 from seqrl.training import fit, make_spec
 
 SMALL = {"dt": dict(embed_dim=16, n_layer=1, context_len=4), "rvs-r": dict(hidden_dim=32),
-         "rvs-g": dict(hidden_dim=32, goal_dims=[0, 2]), "bc": dict(hidden_dim=32)}
+         "rvs-g": dict(hidden_dim=32, goal_dims=[0, 2]), "bc": dict(hidden_dim=32),
+         "tt": dict(embed_dim=16, n_layer=1, n_head=2, context_len=3, plan_context=2, plan_window=2, num_bins=8, beam_width=4,
+                    horizon=2)}
 
 
 @pytest.mark.parametrize("algo", sorted(HEADS))

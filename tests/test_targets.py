@@ -1,6 +1,6 @@
 import numpy as np
 
-from seqrl.data.targets import decrement_target, flat_returns_to_go, returns_to_go
+from seqrl.data.targets import decrement_target, flat_discounted_values, flat_returns_to_go, returns_to_go
 
 
 def test_returns_to_go_hand_computed():
@@ -20,6 +20,12 @@ def test_flat_matches_per_episode_on_random_data():
     rewards = [rng.normal(size=n) for n in lengths]
     flat = flat_returns_to_go(np.concatenate(rewards), np.cumsum(lengths))
     np.testing.assert_allclose(flat, np.concatenate([returns_to_go(r) for r in rewards]), atol=1e-9)
+
+
+def test_discounted_values_from_the_next_step_by_hand():
+    # two episodes: [1, 2, 3] and [4, 5]; V_t = r_{t+1} + g r_{t+2} + ..., 0 at an episode's last step
+    v = flat_discounted_values(np.array([1.0, 2.0, 3.0, 4.0, 5.0]), np.array([3, 5]), 0.5)
+    np.testing.assert_allclose(v, [2 + 0.5 * 3, 3, 0, 5, 0])
 
 
 def test_decrement_target():

@@ -64,7 +64,10 @@ class TTConfig:
     n_expand: int = 2
     """Planner: action samples per beam and step."""
     plan_context: int = 5
-    """Planner: real transitions kept as context; the model sees at most plan_context * D - 1 tokens."""
+    """Planner: previous real transitions kept as context (0: the current observation only)."""
+    plan_window: int = 5
+    """Planner: the model sees at most plan_window * D - 1 tokens, cropped by whole transitions (the paper's rule;
+    a plan that fits, plan_context + horizon <= plan_window, never moves the window and caches best)."""
     k_obs: int = 1
     """Planner: observation tokens drawn from the top-k bins (1: greedy)."""
     k_act: int = 0
@@ -75,12 +78,13 @@ class TTConfig:
     def __post_init__(self) -> None:
         if self.embed_dim < 1 or self.n_head < 1 or self.embed_dim % self.n_head:
             raise SeqrlError(f"--embed-dim ({self.embed_dim}) must be a positive multiple of --n-head ({self.n_head})")
-        for name in ("n_layer", "context_len", "num_bins", "beam_width", "horizon", "n_expand", "plan_context",
+        for name in ("n_layer", "context_len", "num_bins", "beam_width", "horizon", "n_expand", "plan_window",
                      "k_obs"):
             if getattr(self, name) < 1:
                 raise SeqrlError(f"--{name.replace('_', '-')} must be >= 1; got {getattr(self, name)}")
-        if self.plan_context > self.context_len:
-            raise SeqrlError(f"--plan-context ({self.plan_context}) cannot exceed --context-len ({self.context_len})")
+        if self.plan_window > self.context_len or self.plan_context < 0:
+            raise SeqrlError(f"--plan-window ({self.plan_window}) cannot exceed --context-len ({self.context_len}), "
+                             f"and --plan-context ({self.plan_context}) must be >= 0")
         if self.discretization not in ("quantile", "uniform"):
             raise SeqrlError(f"--discretization must be quantile or uniform; got {self.discretization!r}")
         if not (0 <= self.dropout < 1 and 0 <= self.attn_dropout < 1 and 0 <= self.cdf_act < 1
@@ -155,17 +159,49 @@ class TrajectoryTransformer(nn.Module):
         tokens: torch.Tensor,  # [R, L] bin indices at sequence positions start .. start + L - 1
         start: int,  # sequence position of tokens[:, 0]; a position's column is position % D
         positions: torch.Tensor,  # [R, L] int64 position-embedding index of each token
-        mask: torch.Tensor,  # [R, 1, L, Lk] bool from attention_mask() (Lk = L, or past + L with a cache)
-        cache: Optional[Any] = None,  # transformers DynamicCache holding the keys/values of earlier positions
+        mask: torch.Tensor,  # [R, 1, L, L] bool from attention_mask()
     ) -> torch.Tensor:
         """Next-token logits over the N bins of the column each position predicts.  -> [R, L, N]"""
-        d, n = self.transition_dim, self.cfg.num_bins
-        cols = (torch.arange(start, start + tokens.shape[1], device=tokens.device)) % d  # [L]
-        x = self.embed_token(tokens + cols * n)  # [R, L, H]
-        out = self.gpt(inputs_embeds=x, attention_mask=mask, position_ids=positions, cache=cache,
-                       use_cache=cache is not None).last_hidden_state  # [R, L, H]
-        w = self.head[(cols + 1) % d]  # [L, H, N]
-        return torch.bmm(out.transpose(0, 1), w.to(out.dtype)).transpose(0, 1)  # [R, L, N]
+        cols = torch.arange(start, start + tokens.shape[1], device=tokens.device) % self.transition_dim  # [L]
+        out = self.gpt(inputs_embeds=self._embed(tokens, cols), attention_mask=mask,
+                       position_ids=positions).last_hidden_state  # [R, L, H]
+        return self._project(out, cols)
+
+    def cached_logits(
+        self,
+        tokens: torch.Tensor,  # [R, L] bins of the positions after those already in `kv`
+        start: int,  # sequence position of tokens[:, 0]
+        positions: torch.Tensor,  # [R, L] position-embedding indices
+        mask: torch.Tensor,  # [R, 1, L, kv.length + L] bool from attention_mask()
+        kv: "KVBuffer",  # keys/values of the earlier positions; the new ones are written into it
+    ) -> torch.Tensor:
+        """logits() for inference with a key/value cache, through the same GPT-2 blocks' weights.
+        (The planner's fast path; tests check it against logits(), the transformers forward.)  -> [R, L, N]"""
+        r, n = tokens.shape
+        cols = torch.arange(start, start + n, device=tokens.device) % self.transition_dim
+        x = self._embed(tokens, cols) + self.gpt.wpe(positions)  # [R, L, H]
+        end = kv.length + n
+        for i, block in enumerate(self.gpt.h):
+            attn = block.attn
+            q, k, v = (t.view(r, n, attn.num_heads, attn.head_dim).transpose(1, 2)
+                       for t in attn.c_attn(block.ln_1(x)).split(attn.split_size, dim=2))  # [R, heads, L, hd]
+            kv.keys[i][:, :, kv.length:end] = k
+            kv.values[i][:, :, kv.length:end] = v
+            # plain attention: at one query per row, CPU's fused kernel costs more than these two matmuls
+            scores = (q @ kv.keys[i][:, :, :end].transpose(-1, -2)) * attn.head_dim ** -0.5  # [R, heads, L, end]
+            o = scores.masked_fill(~mask, float("-inf")).softmax(-1) @ kv.values[i][:, :, :end]
+            x = x + attn.c_proj(o.transpose(1, 2).reshape(r, n, -1))
+            x = x + block.mlp(block.ln_2(x))
+        kv.length = end
+        return self._project(self.gpt.ln_f(x), cols)
+
+    def _embed(self, tokens: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+        return self.embed_token(tokens + cols * self.cfg.num_bins)  # [R, L, H]
+
+    def _project(self, hidden: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+        """hidden [R, L, H] at positions of columns cols [L] -> logits [R, L, N] of the next columns."""
+        w = self.head[(cols + 1) % self.transition_dim]  # [L, H, N]
+        return torch.bmm(hidden.transpose(0, 1), w.to(hidden.dtype)).transpose(0, 1)
 
     def forward(self, batch: Batch) -> HeadOutput:
         """Weighted next-token cross-entropy over the valid tokens of the windows."""
@@ -186,3 +222,19 @@ class TrajectoryTransformer(nn.Module):
         metrics = {"action_ce": (ce * m * act).sum().detach() / (m * act).sum().clamp(min=1),
                    "value_ce": (ce * m * (cols == d - 1)).sum().detach() / (m * (cols == d - 1)).sum().clamp(min=1)}
         return HeadOutput(loss=loss, metrics=metrics)
+
+
+class KVBuffer:
+    """Preallocated keys and values of every block for R rows, filled left to right."""
+
+    def __init__(self, model: TrajectoryTransformer, rows: int, capacity: int, device: torch.device):
+        cfg = model.cfg
+        shape = (rows, cfg.n_head, capacity, cfg.embed_dim // cfg.n_head)  # [R, heads, capacity, head_dim]
+        self.keys = [torch.empty(shape, device=device) for _ in range(cfg.n_layer)]
+        self.values = [torch.empty(shape, device=device) for _ in range(cfg.n_layer)]
+        self.length = 0  # positions filled
+
+    def select(self, rows: torch.Tensor) -> None:
+        """Keep (and repeat) rows: rows [R'] indices."""
+        self.keys = [k.index_select(0, rows) for k in self.keys]
+        self.values = [v.index_select(0, rows) for v in self.values]

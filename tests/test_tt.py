@@ -1,0 +1,140 @@
+"""Trajectory Transformer: tokens, loss weights, masked value keys, and the planner (cached == uncached)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from seqrl.data.windows import FlatEpisodes, WindowSampler
+from seqrl.hub import from_pretrained, save_pretrained
+from seqrl.models.tt import TrajectoryTransformer, TTConfig
+from seqrl.planning import PlanSettings, TTPolicy, beam_plan, draw, filter_bins
+from seqrl.training import make_spec
+
+SMALL = TTConfig(embed_dim=16, n_layer=2, n_head=2, context_len=4, plan_context=2, plan_window=2, num_bins=10, beam_width=6,
+                 horizon=3, n_expand=2, termination_penalty=-10.0)
+
+
+def make_model(data, cfg=SMALL, seed=0):
+    flat = FlatEpisodes(data, discount=cfg.discount, termination_penalty=cfg.termination_penalty)
+    torch.manual_seed(seed)
+    model = TrajectoryTransformer(cfg, make_spec(data, "synthetic"))
+    model.fit_tokenizer(flat)
+    return model.eval(), flat
+
+
+def test_values_carry_the_termination_penalty(synthetic):
+    flat = FlatEpisodes(synthetic, discount=0.9, termination_penalty=-10.0)
+    r = synthetic.episodes[0]["rewards"].astype(np.float64)  # episode 0 terminates (5 steps)
+    r[-1] -= 10.0
+    expected = [sum(0.9 ** (j - t - 1) * r[j] for j in range(t + 1, 5)) for t in range(5)]
+    np.testing.assert_allclose(flat.values[:5].numpy(), expected, rtol=1e-5)
+    assert FlatEpisodes(synthetic).values is None
+
+
+def test_tokens_are_transition_major_with_per_column_bins(synthetic):
+    model, flat = make_model(synthetic)
+    batch = WindowSampler(flat, 4, 8, seed=0).sample()
+    tokens = model.tokenize(batch)  # [B, K * D]
+    d = model.transition_dim
+    assert d == 3 + 2 + 2 and tokens.shape == (8, 4 * d)
+    b, k = 5, 3
+    joined = np.concatenate([batch.observations[b, k], batch.actions[b, k],
+                             [batch.rewards[b, k] - 10.0 * batch.terminations[b, k]], [batch.values[b, k]]])
+    assert tokens[b, k * d:(k + 1) * d].tolist() == model.discretizer.encode(joined[None])[0].tolist()
+    # one embedding row per (column, bin): the same bin in two columns embeds differently
+    t = torch.zeros(1, d, dtype=torch.long)
+    x = model.embed_token(t + torch.arange(d) * SMALL.num_bins)
+    assert not torch.allclose(x[0, 0], x[0, 1])
+
+
+def test_loss_weights_scale_the_action_tokens(synthetic):
+    batch = WindowSampler(FlatEpisodes(synthetic, discount=0.99, termination_penalty=-10.0), 4, 16, seed=1).sample()
+    losses = {}
+    for w in (1.0, 5.0):
+        model, _ = make_model(synthetic, dataclasses.replace(SMALL, action_weight=w, dropout=0.0, attn_dropout=0.0))
+        out = model(batch)
+        losses[w] = out.loss.item()
+        action_ce = out.metrics["action_ce"].item()
+    valid = batch.attention_mask.bool().repeat_interleave(7, 1)
+    m = valid[:, 1:] & valid[:, :-1]
+    cols = (torch.arange(1, 4 * 7) % 7).expand_as(m)
+    n_act = (m & (cols >= 3) & (cols < 5)).sum().item()
+    # loss = sum(w * ce * mask) / sum(mask): raising the action weight by 4 adds 4 * (action CE sum) / count
+    assert losses[5.0] - losses[1.0] == pytest.approx(4 * action_ce * n_act / m.sum().item(), rel=1e-4)
+
+
+def test_value_tokens_are_never_attended_to(synthetic):
+    model, flat = make_model(synthetic)
+    tokens = model.tokenize(WindowSampler(flat, 4, 2, seed=2).sample())[:, :-1]
+    d, n = model.transition_dim, tokens.shape[1]
+    index = torch.arange(n)
+    valid = torch.ones(2, n, dtype=torch.bool)
+    positions = index.expand(2, n)
+    mask = model.attention_mask(index, index, valid)
+    base = model.logits(tokens, 0, positions, mask)
+    changed = tokens.clone()
+    changed[:, d - 1] = (changed[:, d - 1] + 3) % SMALL.num_bins  # the first value token
+    other = model.logits(changed, 0, positions, mask)
+    diff = (other - base).abs().amax((0, 2))
+    assert diff[d - 1] > 0  # its own position still reads it (residual stream) ...
+    assert torch.all(diff[torch.arange(n) != d - 1] == 0)  # ... no other position does
+
+
+def test_filter_and_draw_by_hand():
+    logits = torch.log(torch.tensor([[0.1, 0.2, 0.3, 0.4]]))
+    # drop the least likely bins holding < 0.35 of the mass: 0.1 (cum 0.1) and 0.2 (cum 0.3)
+    torch.testing.assert_close(filter_bins(logits, cdf=0.35), torch.tensor([[0.0, 0.0, 3 / 7, 4 / 7]]))
+    torch.testing.assert_close(filter_bins(logits, k=1), torch.tensor([[0.0, 0.0, 0.0, 1.0]]))
+    probs = torch.tensor([[0.1, 0.2, 0.3, 0.4]]).expand(4, 4)
+    assert draw(probs, torch.tensor([0.05, 0.15, 0.55, 0.99])).tolist() == [0, 1, 2, 3]
+
+
+def prefix_of(model, lengths, seed=0):
+    """Random real-looking prefixes: `lengths` context transitions per env (left-padded) + an observation."""
+    g = torch.Generator().manual_seed(seed)
+    d, n_ctx = model.transition_dim, max(lengths)
+    prefix = torch.randint(0, model.cfg.num_bins, (len(lengths), n_ctx * d + model.spec.obs_dim), generator=g)
+    first = torch.tensor([(n_ctx - k) * d for k in lengths])
+    return prefix, first
+
+
+def test_cached_and_uncached_plans_are_equal(synthetic):
+    model, _ = make_model(synthetic)
+    # horizon 4 with a 2-transition window: the window slides several times inside one plan
+    settings = PlanSettings.of(model, horizon=4, beam_width=5)
+    prefix, first = prefix_of(model, [2, 0, 1])
+    plans = [beam_plan(model, prefix, first, settings, [np.random.default_rng([7, e]) for e in range(3)],
+                       use_cache=c) for c in (True, False)]
+    assert plans[0].shape == (3, 4 * model.transition_dim - model.spec.obs_dim)
+    assert torch.equal(plans[0], plans[1])
+
+
+def test_an_envs_plan_does_not_depend_on_the_others(synthetic):
+    model, _ = make_model(synthetic)
+    settings = PlanSettings.of(model)
+    prefix, first = prefix_of(model, [1, 1, 1])
+    rngs = lambda: [np.random.default_rng([3, e]) for e in range(3)]  # noqa: E731
+    together = beam_plan(model, prefix, first, settings, rngs())
+    alone = beam_plan(model, prefix[1:2], first[1:2], settings, rngs()[1:2])
+    assert torch.equal(together[1], alone[0])
+
+
+def test_policy_cached_uncached_and_after_save_load(synthetic, tmp_path):
+    model, _ = make_model(synthetic)
+    save_pretrained(model, tmp_path / "tt")
+    loaded = from_pretrained(str(tmp_path / "tt"))
+    assert torch.equal(loaded.bin_edges, model.bin_edges) and loaded.cfg == model.cfg
+    rng = np.random.default_rng(0)
+    steps = [(rng.normal(size=(2, 3)).astype(np.float32), rng.normal(size=2)) for _ in range(4)]
+    runs = []
+    for m, cache in ((model, True), (model, False), (loaded, True)):
+        p = TTPolicy(m, 2, use_cache=cache)
+        p.reset(np.zeros(2), np.arange(2), np.array([0, 1]))
+        runs.append(np.stack([p.act(obs, r, np.arange(2)) for obs, r in steps]))
+    assert runs[0].shape == (4, 2, 2)
+    np.testing.assert_array_equal(runs[0], runs[1])
+    np.testing.assert_array_equal(runs[0], runs[2])
+    # the context holds at most plan_context real transitions, each ending in the placeholder value bin
+    assert len(p.context[0]) == SMALL.plan_context and int(p.context[0][-1][-1]) == SMALL.num_bins - 1
