@@ -27,6 +27,13 @@ HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps
     "rvs-r": ["--algo", "rvs-r"],
     "bc": ["--algo", "bc"],
     "bc10": ["--algo", "bc", "--top-percent", "10"],
+    # TT at a CPU budget: the paper's model, sequences of 5 transitions (the planner's window), batch 64,
+    # no attention dropout (lets CPU attention run fused)
+    "tt": ["--algo", "tt", "--batch-size", "64", "--context-len", "5", "--attn-dropout", "0", "--warmup-steps", "300"],
+}
+EVAL = {  # head -> extra seqrl eval options
+    # a plan of 4 imagined steps after 1 real transition fits the 5-transition window: it never slides
+    "tt": ["--beam-width", "32", "--horizon", "4", "--plan-context", "1"],
 }
 
 
@@ -42,7 +49,7 @@ def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, targe
     train_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     subprocess.run([*seqrl, "eval", str(out), "--target", str(target), "--episodes", str(episodes), "--seed", "0",
-                    "--threads", "1", "--json", str(out / "bench-eval.json")],
+                    "--threads", "1", "--json", str(out / "bench-eval.json"), *EVAL.get(head, [])],
                    check=True, capture_output=True, text=True, cwd=ROOT)
     (res,) = json.loads((out / "bench-eval.json").read_text())
     return {"dataset": dataset, "head": head, "seed": seed, "steps": steps, "target": target,
@@ -58,6 +65,7 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--steps-dt", type=int, default=20_000, help="DT steps (the paper trains 100k)")
     ap.add_argument("--steps-mlp", type=int, default=10_000, help="RvS-R / BC steps")
+    ap.add_argument("--steps-tt", type=int, default=6_000, help="TT steps (batch 64)")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--target", type=float, default=3600.0)
     ap.add_argument("--jobs", type=int, default=2, help="runs in parallel, one thread each")
@@ -68,7 +76,8 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     cells = [(d, h, s) for d in args.datasets for h in args.heads for s in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
-        rows = list(pool.map(lambda c: run_one(c[0], c[1], c[2], args.steps_dt if c[1] == "dt" else args.steps_mlp,
+        steps = {"dt": args.steps_dt, "tt": args.steps_tt}
+        rows = list(pool.map(lambda c: run_one(c[0], c[1], c[2], steps.get(c[1], args.steps_mlp),
                                                args.episodes, args.target, work), cells))
     command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])
     for r in rows:

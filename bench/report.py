@@ -44,6 +44,16 @@ def quality_section(q: dict) -> list[str]:
     return out + [""]
 
 
+def plan_section(plan: dict) -> list[str]:
+    out = [f"`python bench/plan_throughput.py` ({fmt_machine(plan['machine'])}, {plan['threads']} thread, "
+           f"TT {plan['model']}, n_expand {plan['n_expand']}, Hopper-v5, one env, context full):", "",
+           "| beam | horizon | cached ms / env step | uncached ms / env step | speedup |", "|---|---|---|---|---|"]
+    for r in plan["settings"]:
+        out.append(f"| {r['beam_width']} | {r['horizon']} | {r['cached_ms_per_step']:.0f} | "
+                   f"{r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x |")
+    return out + [""]
+
+
 def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> list[str]:
     out = ["### Speed", ""]
     if train:
@@ -80,6 +90,9 @@ def main() -> None:
     if q:
         lines += quality_section(q)
     lines += speed_section(load("train_throughput"), load("eval_throughput"), load("sampler_throughput"))
+    plan = load("plan_throughput")
+    if plan:
+        lines += plan_section(plan)
     lines.append(END)
     readme = ROOT / "README.md"
     text = readme.read_text()
