@@ -120,8 +120,8 @@ def filter_bins(logits: torch.Tensor, k: int = 0, cdf: float = 0.0) -> torch.Ten
 
 def draw(probs: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
     """Inverse-CDF samples: probs [R, N], uniforms [R] in [0, 1) -> [R] bins."""
-    cdf = probs.cumsum(-1)
-    return torch.searchsorted(cdf, (uniforms[:, None] * cdf[:, -1:]).to(cdf.dtype)).squeeze(1).clamp(
+    cdf = probs.cumsum(-1)  # the first bin whose cdf exceeds u: a bin of probability 0 is never drawn
+    return torch.searchsorted(cdf, (uniforms[:, None] * cdf[:, -1:]).to(cdf.dtype), right=True).squeeze(1).clamp(
         max=probs.shape[-1] - 1)
 
 

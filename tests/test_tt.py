@@ -9,7 +9,8 @@ import torch
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.hub import from_pretrained, save_pretrained
 from seqrl.models.tt import TrajectoryTransformer, TTConfig
-from seqrl.planning import PlanSettings, TTPolicy, beam_plan, draw, filter_bins
+from seqrl.models.tt import KVBuffer
+from seqrl.planning import PlanSettings, TokenWindow, TTPolicy, beam_plan, draw, filter_bins
 from seqrl.training import make_spec
 
 SMALL = TTConfig(embed_dim=16, n_layer=2, n_head=2, context_len=4, plan_context=2, plan_window=2, num_bins=10, beam_width=6,
@@ -114,11 +115,13 @@ def test_cached_and_uncached_plans_are_equal(synthetic):
 def test_an_envs_plan_does_not_depend_on_the_others(synthetic):
     model, _ = make_model(synthetic)
     settings = PlanSettings.of(model)
-    prefix, first = prefix_of(model, [1, 1, 1])
+    prefix, first = prefix_of(model, [2, 0, 1])  # left padding differs between envs
     rngs = lambda: [np.random.default_rng([3, e]) for e in range(3)]  # noqa: E731
     together = beam_plan(model, prefix, first, settings, rngs())
-    alone = beam_plan(model, prefix[1:2], first[1:2], settings, rngs()[1:2])
-    assert torch.equal(together[1], alone[0])
+    for e in range(3):
+        n = int(first[e])  # the env alone, without the padding the batch gave it
+        alone = beam_plan(model, prefix[e:e + 1, n:], first[e:e + 1] - n, settings, rngs()[e:e + 1])
+        assert torch.equal(together[e], alone[0])
 
 
 def test_policy_cached_uncached_and_after_save_load(synthetic, tmp_path):
@@ -138,3 +141,86 @@ def test_policy_cached_uncached_and_after_save_load(synthetic, tmp_path):
     np.testing.assert_array_equal(runs[0], runs[2])
     # the context holds at most plan_context real transitions, each ending in the placeholder value bin
     assert len(p.context[0]) == SMALL.plan_context and int(p.context[0][-1][-1]) == SMALL.num_bins - 1
+
+
+def test_cached_decode_matches_the_transformers_forward(synthetic):
+    model, _ = make_model(synthetic)
+    d = model.transition_dim
+    prefix, first = prefix_of(model, [2, 0, 1], seed=4)  # T0 = 2D + 3, rows left-padded differently
+    kv = KVBuffer(model, 3, 64, prefix.device)
+    keys = torch.arange(prefix.shape[1])
+    starts = first
+    mask = model.attention_mask(keys, keys, keys[None] >= starts[:, None])
+    cached = model.cached_logits(prefix, 0, (keys[None] - starts[:, None]).clamp(min=0), mask, kv)
+    full = model.logits(prefix, 0, (keys[None] - starts[:, None]).clamp(min=0), mask)
+    real = keys[None] >= starts[:, None]
+    torch.testing.assert_close(cached[real], full[real], atol=1e-5, rtol=1e-5)
+    tokens = prefix
+    for step in range(d):  # then one token at a time, checked against a fresh full forward
+        tokens = torch.cat([tokens, torch.randint(0, SMALL.num_bins, (3, 1))], 1)
+        t = tokens.shape[1]
+        keys = torch.arange(t)
+        valid = keys[None] >= starts[:, None]
+        inc = model.cached_logits(tokens[:, -1:], t - 1, keys[None, -1:] - starts[:, None],
+                                  model.attention_mask(keys[-1:], keys, valid), kv)[:, -1]
+        ref = model.logits(tokens, 0, (keys[None] - starts[:, None]).clamp(min=0),
+                           model.attention_mask(keys, keys, valid))[:, -1]
+        torch.testing.assert_close(inc, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_window_crops_whole_transitions_by_hand(synthetic):
+    model, _ = make_model(synthetic)
+    d, o = model.transition_dim, model.spec.obs_dim  # 7, 3
+    for n_tokens, first, expected in [(5 * d + o, 0, d), (4 * d + o, 0, 0), (5 * d - 1, 0, 0), (5 * d, 0, d),
+                                      (6 * d + o, d, 2 * d)]:
+        win = TokenWindow(model, torch.zeros(1, n_tokens, dtype=torch.long), torch.tensor([first]), 5 * d - 1)
+        assert int(win.window_starts()[0]) == expected, (n_tokens, first)
+
+
+def test_context_rows_are_the_previous_step(synthetic):
+    model, _ = make_model(synthetic)
+    p = TTPolicy(model, 1, beam_width=2, horizon=1)
+    p.reset(np.zeros(1), np.arange(1), np.arange(1))
+    obs0, obs1 = np.array([[0.3, -0.2, 1.0]], np.float32), np.array([[0.1, 0.4, -1.0]], np.float32)
+    a0 = p.act(obs0, np.array([99.0]), np.arange(1))  # the first reward is ignored
+    p.act(obs1, np.array([0.7]), np.arange(1))
+    row = p.context[0][-1]
+    expected = model.discretizer.encode(np.concatenate([obs0[0], a0[0], [0.7]]), slice(0, 6))
+    assert row[:6].tolist() == expected.tolist() and len(p.context[0]) == 1
+
+
+class StubTT:
+    """A fake TT with obs_dim 1, act_dim 1 (D = 4, 5 bins): action bins 1 and 4 equally likely, the reward is
+    the action's bin (centres 0..4), the value after it is (4 - bin) / 10: the best plan's first action is bin 4
+    and only if rewards and values sit in their own slots of the score."""
+
+    def __init__(self):
+        from seqrl.data.spec import DataSpec
+        from seqrl.models.tt import TrajectoryTransformer
+
+        self.spec = DataSpec(obs_dim=1, act_dim=1, discrete=False, action_low=[-1.0], action_high=[1.0])
+        self.transition_dim, self.cfg = 4, TTConfig(num_bins=5, n_layer=1, n_head=1, embed_dim=4)
+        self.bin_centres = torch.tensor([[0.0] * 5, [0.0] * 5, [0, 1, 2, 3, 4.0], [0, 0.1, 0.2, 0.3, 0.4]])
+        self.attention_mask = lambda q, k, valid: TrajectoryTransformer.attention_mask(self, q, k, valid)
+
+    def logits(self, tokens, start, positions, mask):
+        cols = (torch.arange(start, start + tokens.shape[1]) + 1) % 4  # the column each position predicts
+        out = torch.full((*tokens.shape, 5), -30.0)
+        out[:, cols == 1, 1] = out[:, cols == 1, 4] = 0.0  # action: bins 1 and 4
+        out[:, cols == 0, 0] = 0.0  # next observation: bin 0
+        act = torch.roll(tokens, 1, dims=1)  # the token before a value-predicting position is the reward
+        for i in torch.nonzero(cols == 2).flatten():  # reward: the action's bin
+            out[torch.arange(len(tokens)), i, tokens[:, i]] = 30.0
+        for i in torch.nonzero(cols == 3).flatten():  # value: 4 - the action's bin
+            out[torch.arange(len(tokens)), i, 4 - act[:, i]] = 30.0
+        return out
+
+
+def test_beam_scores_rewards_and_values_in_their_slots():
+    stub = StubTT()
+    settings = PlanSettings(beam_width=4, horizon=2, n_expand=4, plan_context=1, plan_window=3, k_obs=1, k_act=0,
+                            cdf_act=0.0, discount=0.9)
+    prefix, first = torch.zeros(2, 1, dtype=torch.long), torch.zeros(2, dtype=torch.long)
+    plan = beam_plan(stub, prefix, first, settings, [np.random.default_rng(e) for e in range(2)], use_cache=False)
+    assert plan.shape == (2, 2 * 4 - 1)
+    assert plan[:, 0].tolist() == [4, 4] and plan[:, 1].tolist() == [4, 4]  # best action and its reward bin

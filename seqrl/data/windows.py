@@ -60,7 +60,7 @@ class FlatEpisodes:
         rtg = cat("returns_to_go") if "returns_to_go" in eps[0] else flat_returns_to_go(rewards, self.ends)
         self.returns_to_go = torch.from_numpy(rtg.astype(np.float32))  # [N] relabelled where the data says so
         self.terminations = torch.from_numpy(cat("terminations").astype(bool))  # [N]
-        self.termination_penalty = termination_penalty
+        self.discount, self.termination_penalty = discount, termination_penalty
         self.values = None if discount is None else torch.from_numpy(flat_discounted_values(
             rewards + termination_penalty * self.terminations.numpy(), self.ends, discount).astype(np.float32))  # [N]
         episode_of = np.repeat(np.arange(len(eps)), lengths)

@@ -125,6 +125,10 @@ class TrajectoryTransformer(nn.Module):
 
     def fit_tokenizer(self, flat: FlatEpisodes) -> None:
         """Fit the per-column bins on every transition of the training data."""
+        if flat.values is None or (flat.discount, flat.termination_penalty) != (self.cfg.discount,
+                                                                            self.cfg.termination_penalty):
+            raise SeqrlError("TT needs FlatEpisodes(data, discount=cfg.discount, "
+                             "termination_penalty=cfg.termination_penalty)")
         joined = torch.cat([flat.observations, flat.actions, self._rewards(flat.rewards, flat.terminations)[:, None],
                             flat.values[:, None]], dim=1)
         disc = Discretizer.fit(joined, self.cfg.num_bins, self.cfg.discretization)
@@ -177,6 +181,8 @@ class TrajectoryTransformer(nn.Module):
     ) -> torch.Tensor:
         """logits() for inference with a key/value cache, through the same GPT-2 blocks' weights.
         (The planner's fast path; tests check it against logits(), the transformers forward.)  -> [R, L, N]"""
+        if self.training:
+            raise RuntimeError("cached_logits is for inference: call model.eval() (it runs no dropout)")
         r, n = tokens.shape
         cols = torch.arange(start, start + n, device=tokens.device) % self.transition_dim
         x = self._embed(tokens, cols) + self.gpt.wpe(positions)  # [R, L, H]
@@ -188,7 +194,7 @@ class TrajectoryTransformer(nn.Module):
             kv.keys[i][:, :, kv.length:end] = k
             kv.values[i][:, :, kv.length:end] = v
             # plain attention: at one query per row, CPU's fused kernel costs more than these two matmuls
-            scores = (q @ kv.keys[i][:, :, :end].transpose(-1, -2)) * attn.head_dim ** -0.5  # [R, heads, L, end]
+            scores = (q @ kv.keys[i][:, :, :end].transpose(-1, -2)) * attn.scaling  # [R, heads, L, end]
             o = scores.masked_fill(~mask, float("-inf")).softmax(-1) @ kv.values[i][:, :, :end]
             x = x + attn.c_proj(o.transpose(1, 2).reshape(r, n, -1))
             x = x + block.mlp(block.ln_2(x))
@@ -230,8 +236,9 @@ class KVBuffer:
     def __init__(self, model: TrajectoryTransformer, rows: int, capacity: int, device: torch.device):
         cfg = model.cfg
         shape = (rows, cfg.n_head, capacity, cfg.embed_dim // cfg.n_head)  # [R, heads, capacity, head_dim]
-        self.keys = [torch.empty(shape, device=device) for _ in range(cfg.n_layer)]
-        self.values = [torch.empty(shape, device=device) for _ in range(cfg.n_layer)]
+        dtype = model.head.dtype
+        self.keys = [torch.empty(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)]
+        self.values = [torch.empty(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)]
         self.length = 0  # positions filled
 
     def select(self, rows: torch.Tensor) -> None:
