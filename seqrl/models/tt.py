@@ -191,10 +191,10 @@ class TrajectoryTransformer(nn.Module):
             attn = block.attn
             q, k, v = (t.view(r, n, attn.num_heads, attn.head_dim).transpose(1, 2)
                        for t in attn.c_attn(block.ln_1(x)).split(attn.split_size, dim=2))  # [R, heads, L, hd]
-            kv.keys[i][:, :, kv.length:end] = k
+            kv.keys[i][..., kv.length:end] = k.transpose(-1, -2)
             kv.values[i][:, :, kv.length:end] = v
             # plain attention: at one query per row, CPU's fused kernel costs more than these two matmuls
-            scores = (q @ kv.keys[i][:, :, :end].transpose(-1, -2)) * attn.scaling  # [R, heads, L, end]
+            scores = (q @ kv.keys[i][..., :end]) * attn.scaling  # [R, heads, L, end]
             o = scores.masked_fill(~mask, float("-inf")).softmax(-1) @ kv.values[i][:, :, :end]
             x = x + attn.c_proj(o.transpose(1, 2).reshape(r, n, -1))
             x = x + block.mlp(block.ln_2(x))
@@ -235,10 +235,12 @@ class KVBuffer:
 
     def __init__(self, model: TrajectoryTransformer, rows: int, capacity: int, device: torch.device):
         cfg = model.cfg
-        shape = (rows, cfg.n_head, capacity, cfg.embed_dim // cfg.n_head)  # [R, heads, capacity, head_dim]
-        dtype = model.head.dtype
-        self.keys = [torch.empty(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)]
-        self.values = [torch.empty(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)]
+        hd, dtype = cfg.embed_dim // cfg.n_head, model.head.dtype
+        # keys stored transposed, [R, heads, head_dim, capacity], so a filled prefix is a plain GEMM operand
+        self.keys = [torch.empty(rows, cfg.n_head, hd, capacity, device=device, dtype=dtype)
+                     for _ in range(cfg.n_layer)]
+        self.values = [torch.empty(rows, cfg.n_head, capacity, hd, device=device, dtype=dtype)  # [R, heads, cap, hd]
+                       for _ in range(cfg.n_layer)]
         self.length = 0  # positions filled
 
     def select(self, rows: torch.Tensor) -> None:
