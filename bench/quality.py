@@ -37,6 +37,17 @@ EVAL = {  # head -> extra seqrl eval options
 }
 
 
+def logged_train_seconds(metrics: Path) -> float:
+    """Training wall time of a finished run from its metrics.jsonl (steps between log lines / steps_per_s)."""
+    total, prev = 0.0, 0
+    for line in metrics.read_text().splitlines():
+        m = json.loads(line)
+        if "steps_per_s" in m:
+            total += (m["step"] - prev) / m["steps_per_s"]
+            prev = m["step"]
+    return total
+
+
 def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, target: float, work: Path) -> dict:
     out = work / f"{dataset}-{head}-s{seed}-{steps}"
     seqrl = [sys.executable, "-c", "import sys; from seqrl.cli import main; sys.exit(main(sys.argv[1:]))"]
@@ -47,6 +58,8 @@ def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, targe
                         "--checkpoint-every", str(max(1000, steps // 5)), "--resume", *HEADS[head]],
                        check=True, capture_output=True, text=True, cwd=ROOT)
     train_s = time.perf_counter() - t0
+    if train_s < 60:  # trained earlier (same options, e.g. by hand with `seqrl train`): time it from its log
+        train_s = logged_train_seconds(out / "metrics.jsonl")
     t0 = time.perf_counter()
     subprocess.run([*seqrl, "eval", str(out), "--target", str(target), "--episodes", str(episodes), "--seed", "0",
                     "--threads", "1", "--json", str(out / "bench-eval.json"), *EVAL.get(head, [])],
