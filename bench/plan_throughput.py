@@ -3,7 +3,8 @@
 Plans for real Hopper-v5 observations with a paper-size TT (4 layers, 4 heads, embed 128, 100 bins;
 random weights and bins fitted on the shared data unless --model gives a trained one), one env, the
 real context of the previous steps, at beam 32 / horizon 5 and at the paper's beam 128 / horizon 15.
-Both paths compute the same plan (tests/test_tt.py); the uncached one reruns the whole window per token.
+Both paths plan the same states with the same random state (and must choose the same actions: printed);
+the uncached one reruns the transformers forward over the whole window for every token.
 
     python bench/plan_throughput.py [--quick] [--model DIR] [--threads 1] [--json FILE]
 """
@@ -31,36 +32,48 @@ from seqrl.planning import TTPolicy  # noqa: E402
 from seqrl.training import make_spec  # noqa: E402
 
 
-def ms_per_step(model: TrajectoryTransformer, beam: int, horizon: int, steps: int, use_cache: bool) -> float:
-    """Median ms per planned env step over `steps` steps of one Hopper episode (after `plan_context` warm steps,
-    so the context is full as in the steady state)."""
+def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: int,
+               steps: int) -> tuple[float, float, bool]:
+    """Median ms per planned env step, cached and uncached, at the same states of one Hopper episode.
+
+    The cached policy drives the episode; after `context` steps (a full context, the steady state)
+    each of the next `steps` states is also planned by an uncached policy given the same context and
+    random state. Returns (cached ms, uncached ms, whether both chose the same actions)."""
+    import copy
+
     env = gym.make("Hopper-v5")
     obs, _ = env.reset(seed=0)
-    policy = TTPolicy(model, 1, beam_width=beam, horizon=horizon, use_cache=use_cache)
-    policy.reset(np.zeros(1), np.arange(1), np.arange(1))
-    reward, times = np.zeros(1), []
-    warm = model.cfg.plan_context
-    for i in range(warm + steps):
+    opts = {"beam_width": beam, "horizon": horizon, "plan_context": context}
+    cached = TTPolicy(model, 1, use_cache=True, **opts)
+    cached.reset(np.zeros(1), np.arange(1), np.arange(1))
+    reward, times, same = np.zeros(1), {True: [], False: []}, True
+    for i in range(context + steps):
+        timed = i >= context
+        if timed:
+            uncached = TTPolicy(model, 1, use_cache=False, **opts)
+            for name in ("context", "prev_obs", "prev_action", "t", "rngs"):
+                setattr(uncached, name, copy.deepcopy(getattr(cached, name)))
+            t0 = time.perf_counter()
+            slow = uncached.act(obs[None].astype(np.float32), reward, np.arange(1))
+            times[False].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        action = policy.act(obs[None].astype(np.float32), reward, np.arange(1))
-        if i >= warm:
-            times.append(time.perf_counter() - t0)
+        action = cached.act(obs[None].astype(np.float32), reward, np.arange(1))
+        if timed:
+            times[True].append(time.perf_counter() - t0)
+            same &= bool(np.array_equal(action, slow))
         obs, r, term, trunc, _ = env.step(action[0])
         reward = np.array([r])
         if term or trunc:
-            obs, _ = env.reset(seed=i + 1)
-            policy.reset(np.zeros(1), np.arange(1), np.arange(1))
-            reward = np.zeros(1)
-    return 1000 * float(np.median(times))
+            raise SystemExit("bench: the episode ended during warm-up; use another --model or fewer --steps")
+    return 1000 * float(np.median(times[True])), 1000 * float(np.median(times[False])), same
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a trained seqrl TT on Hopper-v5 (default: random weights)")
-    ap.add_argument("--steps", type=int, default=5, help="planned env steps timed per cached setting")
-    ap.add_argument("--uncached-steps", type=int, default=1, help="the same for the uncached path (slow)")
+    ap.add_argument("--steps", type=int, default=2, help="env steps planned both ways per setting")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--quick", action="store_true", help="beam 32 / horizon 5 only, 2 steps")
+    ap.add_argument("--quick", action="store_true", help="beam 32 / horizon 5 only, 1 step")
     ap.add_argument("--json", default=str(RESULTS / "plan_throughput.json"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -73,18 +86,22 @@ def main() -> None:
         model = TrajectoryTransformer(cfg, make_spec(data, "hopper-medium-replay-v5"))
         model.fit_tokenizer(FlatEpisodes(data, discount=cfg.discount, termination_penalty=cfg.termination_penalty))
     model.eval()
-    settings = [(32, 5)] if args.quick else [(32, 5), (128, 15)]
-    steps = 2 if args.quick else args.steps
+    paper = model.cfg.plan_context
+    # (beam, horizon, context transitions): the paper's two beam settings, and the one bench/quality.py evaluates
+    # with (1 context transition + 4 imagined fit the 5-transition window: it never slides)
+    settings = [(32, 5, paper)] if args.quick else [(32, 5, paper), (128, 15, paper), (32, 4, 1)]
+    steps = 1 if args.quick else args.steps
     rows = []
-    print(f"{'beam':>5} {'horizon':>7} {'cached ms/step':>15} {'uncached ms/step':>17} {'speedup':>8}")
-    for beam, horizon in settings:
-        cached = ms_per_step(model, beam, horizon, steps, True)
-        uncached = ms_per_step(model, beam, horizon, min(steps, args.uncached_steps), False)
-        rows.append({"beam_width": beam, "horizon": horizon, "cached_ms_per_step": cached,
-                     "uncached_ms_per_step": uncached, "speedup": uncached / cached})
-        print(f"{beam:>5} {horizon:>7} {cached:>15.0f} {uncached:>17.0f} {uncached / cached:>7.1f}x", flush=True)
+    print(f"{'beam':>5} {'horizon':>7} {'context':>7} {'cached ms/step':>15} {'uncached ms/step':>17} "
+          f"{'speedup':>8} same plan")
+    for beam, horizon, context in settings:
+        cached, uncached, same = time_plans(model, beam, horizon, context, steps)
+        rows.append({"beam_width": beam, "horizon": horizon, "plan_context": context, "cached_ms_per_step": cached,
+                     "uncached_ms_per_step": uncached, "speedup": uncached / cached, "same_actions": same})
+        print(f"{beam:>5} {horizon:>7} {context:>7} {cached:>15.0f} {uncached:>17.0f} {uncached / cached:>7.1f}x "
+              f"{same}", flush=True)
     write_json(args.json, {"machine": machine(), "model": args.model or "random weights (paper size, context 5)",
-                           "n_expand": model.cfg.n_expand, "plan_context": model.cfg.plan_context,
+                           "n_expand": model.cfg.n_expand, "plan_window": model.cfg.plan_window,
                            "threads": args.threads, "settings": rows, "peak_rss_mb": peak_rss_mb()})
 
 

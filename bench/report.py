@@ -26,31 +26,41 @@ def fmt_machine(m: dict) -> str:
     return f"{m['date']}, {m['cores']}-core {m['cpu']}, torch {m['torch']}"
 
 
+HEAD_LABELS = {
+    "dt": "seqrl DT", "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
+    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
+    "bc10": "seqrl 10%BC",
+}
+
+
 def quality_section(q: dict) -> list[str]:
     commands = sorted({r["command"] for r in q["rows"]})
     out = ["### Quality: Hopper-v5 shared datasets", "",
            f"({fmt_machine(q['machine'])}) Normalized score (D4RL hopper references) of the last model, 10 episodes "
            "at target 3600, mean +/- std over seeds; wall time of one training run on one thread. Produced by:", "",
            *[f"    {c}" for c in commands], "",
-           "| dataset | head | steps | seeds | normalized score | mean return | train min |",
-           "|---|---|---|---|---|---|---|"]
+           "| dataset | head | steps | seeds | normalized score | per seed | mean return | train min |",
+           "|---|---|---|---|---|---|---|---|"]
     rows = q["rows"]
     for key in sorted({(r["dataset"], r["head"], r["steps"]) for r in rows}):
-        cell = [r for r in rows if (r["dataset"], r["head"], r["steps"]) == key]
+        cell = sorted((r for r in rows if (r["dataset"], r["head"], r["steps"]) == key), key=lambda r: r["seed"])
         ns = np.array([r["normalized_score"] for r in cell])
         ret = np.array([r["mean_return"] for r in cell])
-        out.append(f"| {key[0]} | {key[1]} | {key[2]} | {len(cell)} | {ns.mean():.1f} +/- {ns.std():.1f} | "
+        out.append(f"| {key[0]} | {HEAD_LABELS.get(key[1], key[1])} | {key[2]} | {len(cell)} | "
+                   f"{ns.mean():.1f} +/- {ns.std():.1f} | {', '.join(f'{x:.1f}' for x in ns)} | "
                    f"{ret.mean():.0f} | {np.mean([r['train_seconds'] for r in cell]) / 60:.1f} |")
     return out + [""]
 
 
 def plan_section(plan: dict) -> list[str]:
-    out = [f"`python bench/plan_throughput.py` ({fmt_machine(plan['machine'])}, {plan['threads']} thread, "
-           f"TT {plan['model']}, n_expand {plan['n_expand']}, Hopper-v5, one env, context full):", "",
-           "| beam | horizon | cached ms / env step | uncached ms / env step | speedup |", "|---|---|---|---|---|"]
+    out = [f"`python bench/plan_throughput.py --model MODEL` ({fmt_machine(plan['machine'])}, {plan['threads']} "
+           f"thread, TT `{plan['model']}`, n_expand {plan['n_expand']}, window {plan['plan_window']} transitions, "
+           "Hopper-v5, one env, planning the same states both ways):", "",
+           "| beam | horizon | context transitions | cached ms / env step | uncached ms / env step | speedup | "
+           "same actions |", "|---|---|---|---|---|---|---|"]
     for r in plan["settings"]:
-        out.append(f"| {r['beam_width']} | {r['horizon']} | {r['cached_ms_per_step']:.0f} | "
-                   f"{r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x |")
+        out.append(f"| {r['beam_width']} | {r['horizon']} | {r['plan_context']} | {r['cached_ms_per_step']:.0f} | "
+                   f"{r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x | {r['same_actions']} |")
     return out + [""]
 
 
