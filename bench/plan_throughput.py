@@ -3,8 +3,9 @@
 Plans for real Hopper-v5 observations with a paper-size TT (4 layers, 4 heads, embed 128, 100 bins;
 random weights and bins fitted on the shared data unless --model gives a trained one), one env, the
 real context of the previous steps, at beam 32 / horizon 5 and at the paper's beam 128 / horizon 15.
-Both paths plan the same states with the same random state (and must choose the same actions: printed);
-the uncached one reruns the transformers forward over the whole window for every token.
+Both paths plan the same states with the same random state; the uncached one reruns the transformers
+forward over the whole window for every token. Their logits agree to float rounding (printed); a beam
+search over 10^5 draws can still break a near-tie the other way, so "same actions" is reported, not assumed.
 
     python bench/plan_throughput.py [--quick] [--model DIR] [--threads 1] [--json FILE]
 """
@@ -28,7 +29,7 @@ from seqrl.data.importers import load_d4rl_hdf5  # noqa: E402
 from seqrl.data.windows import FlatEpisodes  # noqa: E402
 from seqrl.hub import from_pretrained  # noqa: E402
 from seqrl.models.tt import TrajectoryTransformer, TTConfig  # noqa: E402
-from seqrl.planning import TTPolicy  # noqa: E402
+from seqrl.planning import TokenWindow, TTPolicy  # noqa: E402
 from seqrl.training import make_spec  # noqa: E402
 
 
@@ -68,6 +69,25 @@ def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: i
     return 1000 * float(np.median(times[True])), 1000 * float(np.median(times[False])), same
 
 
+def logit_gap(model: TrajectoryTransformer, rows: int = 64, transitions: int = 3) -> float:
+    """Largest |logit difference| between the cached and uncached paths over `transitions` transitions of
+    tokens after a full 5-transition context (the window slides at every transition)."""
+    d, n = model.transition_dim, model.cfg.num_bins
+    g = torch.Generator().manual_seed(0)
+    prefix = torch.randint(0, n, (rows, model.cfg.plan_window * d + model.spec.obs_dim), generator=g)
+    first = torch.zeros(rows, dtype=torch.long)
+    fast, slow = (TokenWindow(model, prefix, first, model.cfg.plan_window * d - 1, c) for c in (True, False))
+    gap = 0.0
+    with torch.no_grad():
+        for _ in range(transitions * d):
+            a, b = fast.next_logits(), slow.next_logits()
+            gap = max(gap, float((a - b).abs().max()))
+            token = torch.randint(0, n, (rows,), generator=g)
+            fast.append(token)
+            slow.append(token)
+    return gap
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a trained seqrl TT on Hopper-v5 (default: random weights)")
@@ -100,7 +120,9 @@ def main() -> None:
                      "uncached_ms_per_step": uncached, "speedup": uncached / cached, "same_actions": same})
         print(f"{beam:>5} {horizon:>7} {context:>7} {cached:>15.0f} {uncached:>17.0f} {uncached / cached:>7.1f}x "
               f"{same}", flush=True)
-    write_json(args.json, {"machine": machine(), "model": args.model or "random weights (paper size, context 5)",
+    gap = logit_gap(model)
+    print(f"largest |logit difference| cached vs uncached over 3 sliding-window transitions: {gap:.1e}")
+    write_json(args.json, {"machine": machine(), "max_logit_difference": gap, "model": args.model or "random weights (paper size, context 5)",
                            "n_expand": model.cfg.n_expand, "plan_window": model.cfg.plan_window,
                            "threads": args.threads, "settings": rows, "peak_rss_mb": peak_rss_mb()})
 

@@ -61,6 +61,10 @@ def plan_section(plan: dict) -> list[str]:
     for r in plan["settings"]:
         out.append(f"| {r['beam_width']} | {r['horizon']} | {r['plan_context']} | {r['cached_ms_per_step']:.0f} | "
                    f"{r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x | {r['same_actions']} |")
+    if "max_logit_difference" in plan:
+        out += ["", f"Largest logit difference between the two paths over three transitions of a sliding window: "
+                f"{plan['max_logit_difference']:.1e} (float rounding; the same actions are not guaranteed where a "
+                "beam search over 10^5 draws meets a near-tie)."]
     return out + [""]
 
 
