@@ -5,7 +5,7 @@ random weights and bins fitted on the shared data unless --model gives a trained
 real context of the previous steps, at beam 32 / horizon 5 and at the paper's beam 128 / horizon 15.
 Both paths plan the same states with the same random state; the uncached one reruns the transformers
 forward over the whole window for every token. Their logits agree to float rounding (printed); a beam
-search over 10^5 draws can still break a near-tie the other way, so "same actions" is reported, not assumed.
+search of thousands of draws can still break a near-tie the other way, so "same actions" is reported.
 
     python bench/plan_throughput.py [--quick] [--model DIR] [--threads 1] [--json FILE]
 """

@@ -64,7 +64,7 @@ def plan_section(plan: dict) -> list[str]:
     if "max_logit_difference" in plan:
         out += ["", f"Largest logit difference between the two paths over three transitions of a sliding window: "
                 f"{plan['max_logit_difference']:.1e} (float rounding; the same actions are not guaranteed where a "
-                "beam search over 10^5 draws meets a near-tie)."]
+                "beam search of thousands of draws meets a near-tie)."]
     return out + [""]
 
 
