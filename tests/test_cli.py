@@ -110,6 +110,10 @@ def test_trajectory_transformer_trains_and_plans_from_the_cli(reacher_data, tmp_
     assert r.returncode == 0, r.stderr
     (res,) = json.loads((tmp_path / "e.json").read_text())
     assert res["episodes"] == 2 and all(n == 5 for n in res["lengths"])
+    r = seqrl("sweep", str(out), "--targets", "1", "2", "--episodes", "1", "--max-episode-steps", "3",
+              "--beam-width", "2", "--horizon", "1", "--out", str(tmp_path / "sweep"), "--threads", "1")
+    assert r.returncode == 0, r.stderr
+    assert [r["target"] for r in json.loads((tmp_path / "sweep" / "sweep.json").read_text())["rows"]] == [1, 2]
     r = seqrl("eval", str(out), "--episodes", "1", "--plan-window", "9")  # beyond the trained context
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "--plan-window" in r.stderr
     r = seqrl("eval", str(out), "--episodes", "1", "--hold-target")
