@@ -96,6 +96,8 @@ def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
             name = f"{mapping[head]}.{rest}"
         if name in hf_sd and hf_sd[name].shape == v.shape:
             new[name] = v
+        elif name == "encoder.wpe.weight":  # HF keeps 1024 positions, seqrl 3K; both use position 0 only
+            new[name] = torch.cat([v, hf_sd[name][len(v):]])
     hf.load_state_dict(new, strict=False)
 
 

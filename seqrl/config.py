@@ -71,6 +71,8 @@ class TrainConfig:
     """Experiment tracker: none, wandb (offline unless WANDB_MODE is set) or tensorboard."""
     env: Optional[str] = None
     """Gymnasium env id of the data, if the dataset does not record it."""
+    window_anchor: str = "end"
+    """Training windows: end (a uniformly drawn step ends the window, left-padded at episode starts, as at evaluation) or start (it starts the window, cut at the episode end: the HF blog's sampling)."""
     top_percent: float = 100.0
     """Train only on the best X%% of episodes by return (filtered BC with --algo bc: 10, 25, 40; 100 = all)."""
     threads: int = 0

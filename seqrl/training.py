@@ -98,6 +98,7 @@ def check_train_config(cfg: TrainConfig) -> None:
     check_choice(cfg.schedule, ("constant", "cosine"), "--schedule")
     check_choice(cfg.mixed_precision, ("no", "bf16", "fp16"), "--mixed-precision")
     check_choice(cfg.log_with, ("none", "wandb", "tensorboard"), "--log-with")
+    check_choice(cfg.window_anchor, ("end", "start"), "--window-anchor")
     if not 0 <= cfg.betas[0] < 1 or not 0 <= cfg.betas[1] < 1:
         raise SeqrlError(f"--betas must lie in [0, 1); got {cfg.betas}")
 
@@ -169,7 +170,8 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
     sampler = WindowSampler(flat, model_cfg.context_len, cfg.batch_size,
                             seed=cfg.seed * 7919 + accelerator.process_index,
                             weights=top_percent_weights(data, cfg.top_percent),
-                            hindsight_goals=getattr(model_cfg, "conditioning", None) == "goal")
+                            hindsight_goals=getattr(model_cfg, "conditioning", None) == "goal",
+                            anchor=cfg.window_anchor)
     training_dict = to_jsonable(replace(cfg, resume=False))
 
     start = 0

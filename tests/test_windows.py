@@ -44,3 +44,21 @@ def test_sampler_is_length_weighted(synthetic):
     first_ep_share = float((b.observations[:, -1, 0].unsqueeze(1) == flat.observations[:5, 0]).any(1).float().mean())
     assert abs(first_ep_share - lengths[0] / lengths.sum()) < 0.02
     assert last_t.max() == lengths.max() - 1
+
+
+def test_start_anchored_windows_begin_at_the_drawn_step(synthetic):
+    flat = FlatEpisodes(synthetic)
+    s = WindowSampler(flat, 4, 512, seed=0, anchor="start")
+    b = s.sample()
+    valid = b.attention_mask.bool()
+    assert valid[:, -1].all()  # right-aligned: the last slot is real, padding only on the left
+    first_t = torch.where(valid, b.timesteps, 10**6).amin(1)
+    n_valid = valid.sum(1)
+    # an episode of length L drawn at step t gives min(K, L - t) real steps starting at t
+    for i in range(64):
+        t, n = int(first_t[i]), int(n_valid[i])
+        row_obs = b.observations[i, -n]
+        j = int((flat.observations == row_obs).all(1).nonzero()[0])
+        length = int(flat.episode_end[j] - flat.episode_start[j])
+        assert int(flat.timesteps[j]) == t and n == min(4, length - t)
+    assert (first_t[n_valid < 4] > 0).any()  # some windows are cut at an episode's end, not its start

@@ -1,9 +1,10 @@
 """Flat episode arrays and the length-weighted window sampler.
 
-Every window ends at a transition drawn uniformly from all transitions (which is length-weighted
-episode sampling with a uniform position) and reaches back K steps, left-padded at the episode start.
-That matches evaluation, where the model always sees the K most recent steps and a short history
-only at the start of an episode. Sampling is index arithmetic over flat tensors: no per-sample Python.
+By default every window ends at a transition drawn uniformly from all transitions (which is
+length-weighted episode sampling with a uniform position) and reaches back K steps, left-padded at the
+episode start. That matches evaluation, where the model always sees the K most recent steps and a short
+history only at the start of an episode. anchor="start" is the HF blog's sampling instead: the drawn
+transition starts the window, which is cut at the episode's end (and left-padded). Sampling is index arithmetic over flat tensors: no per-sample Python.
 """
 
 from __future__ import annotations
@@ -74,11 +75,13 @@ class FlatEpisodes:
     def __len__(self) -> int:
         return len(self.rewards)
 
-    def windows(self, last: torch.Tensor, context_len: int) -> Batch:
-        """Windows of `context_len` steps ending at flat indices `last` ([B] int64), left-padded."""
+    def windows(self, last: torch.Tensor, context_len: int, first: Optional[torch.Tensor] = None) -> Batch:
+        """Windows of `context_len` steps ending at flat indices `last` ([B] int64), left-padded; steps
+        before `first` ([B], default: the episode start) count as padding too."""
         offsets = torch.arange(context_len - 1, -1, -1)  # [K]: K-1 ... 0
         idx = last[:, None] - offsets[None, :]  # [B, K]
-        valid = idx >= self.episode_start[last][:, None]  # [B, K]
+        lo = self.episode_start[last] if first is None else torch.maximum(self.episode_start[last], first)
+        valid = idx >= lo[:, None]  # [B, K]
         idx = torch.where(valid, idx, last[:, None])  # padded slots read a real row, then get zeroed
         m = valid.to(torch.float32)
         obs = self.observations[idx] * m[..., None]
@@ -102,7 +105,10 @@ class WindowSampler:
     """Draws batches of windows with its own torch.Generator, so a resumed run draws the same batches."""
 
     def __init__(self, flat: FlatEpisodes, context_len: int, batch_size: int, seed: int,
-                 weights: Optional[torch.Tensor] = None, hindsight_goals: bool = False):
+                 weights: Optional[torch.Tensor] = None, hindsight_goals: bool = False, anchor: str = "end"):
+        if anchor not in ("end", "start"):
+            raise ValueError(f"anchor must be end or start; got {anchor!r}")
+        self.anchor = anchor  # end: the drawn step ends the window; start: it starts it (the HF blog's sampling)
         self.flat = flat
         self.context_len = context_len
         self.batch_size = batch_size
@@ -115,7 +121,12 @@ class WindowSampler:
             last = torch.randint(len(self.flat), (self.batch_size,), generator=self.generator)
         else:
             last = torch.multinomial(self.weights, self.batch_size, replacement=True, generator=self.generator)
-        batch = self.flat.windows(last, self.context_len)
+        if self.anchor == "start":  # the drawn step starts the window, cut at the episode's end, left-padded
+            first = last
+            last = torch.minimum(first + self.context_len - 1, self.flat.episode_end[first] - 1)
+            batch = self.flat.windows(last, self.context_len, first)
+        else:
+            batch = self.flat.windows(last, self.context_len)
         if self.hindsight_goals:
             u = torch.rand(self.batch_size, generator=self.generator, dtype=torch.float64)
             goal = hindsight_goal_indices(last.numpy(), self.flat.episode_end[last].numpy(), u.numpy())
