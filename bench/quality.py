@@ -23,8 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, ROOT, dataset_path, machine  # noqa: E402
 
 HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps)
-    "dt": ["--algo", "dt", "--warmup-steps", "1000"],
-    "dt-start": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start"],  # the HF blog's windows
+    "dt": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start"],  # DT's default windows
+    "dt-end": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "end"],
     "rvs-r": ["--algo", "rvs-r"],
     "bc": ["--algo", "bc"],
     "bc10": ["--algo", "bc", "--top-percent", "10"],
@@ -90,7 +90,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     cells = [(d, h, s) for d in args.datasets for h in args.heads for s in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
-        steps = {"dt": args.steps_dt, "dt-start": args.steps_dt, "tt": args.steps_tt}
+        steps = {"dt": args.steps_dt, "dt-end": args.steps_dt, "tt": args.steps_tt}
         rows = list(pool.map(lambda c: run_one(c[0], c[1], c[2], steps.get(c[1], args.steps_mlp),
                                                args.episodes, args.target, work), cells))
     command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])

@@ -27,7 +27,8 @@ def fmt_machine(m: dict) -> str:
 
 
 HEAD_LABELS = {
-    "dt": "seqrl DT", "dt-start": "seqrl DT, `--window-anchor start` (the HF blog's windows)", "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
+    "dt": "seqrl DT (windows start at the drawn step: the default)", "dt-end": "seqrl DT, `--window-anchor end`",
+    "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
     "tt": "seqrl TT (beam 32, horizon 4, 1 context transition)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
     "bc10": "seqrl 10%BC",
 }

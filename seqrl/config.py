@@ -71,8 +71,8 @@ class TrainConfig:
     """Experiment tracker: none, wandb (offline unless WANDB_MODE is set) or tensorboard."""
     env: Optional[str] = None
     """Gymnasium env id of the data, if the dataset does not record it."""
-    window_anchor: str = "end"
-    """Training windows: end (a uniformly drawn step ends the window, left-padded at episode starts, as at evaluation) or start (it starts the window, cut at the episode end: the HF blog's sampling)."""
+    window_anchor: str = "start"
+    """Training windows: start (a uniformly drawn step starts the window, which is cut at the episode end and left-padded: the sampling of the DT paper's code, CORL and the HF blog) or end (the drawn step ends the window, which reaches back K steps, left-padded at episode starts)."""
     top_percent: float = 100.0
     """Train only on the best X%% of episodes by return (filtered BC with --algo bc: 10, 25, 40; 100 = all)."""
     threads: int = 0

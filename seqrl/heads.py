@@ -30,7 +30,8 @@ class Head:
 
 RVS_TRAIN = {"lr": 1e-3, "batch_size": 1024, "warmup_steps": 0, "weight_decay": 0.0, "grad_clip": 0.0}
 TT_TRAIN = {"lr": 6e-4, "betas": (0.9, 0.95), "weight_decay": 0.1, "grad_clip": 1.0, "batch_size": 256,
-            "warmup_steps": 500, "schedule": "cosine"}  # the TT paper's optimizer (warmup: ~1 epoch there)
+            "warmup_steps": 500, "schedule": "cosine",  # the TT paper's optimizer (warmup: ~1 epoch there)
+            "window_anchor": "end"}  # as measured in the README (the paper's code starts windows at each step)
 
 HEADS: dict[str, Head] = {
     "dt": Head(DTConfig, DecisionTransformer, DTPolicy, ("decision-transformer",)),

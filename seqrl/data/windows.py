@@ -1,10 +1,12 @@
 """Flat episode arrays and the length-weighted window sampler.
 
-By default every window ends at a transition drawn uniformly from all transitions (which is
-length-weighted episode sampling with a uniform position) and reaches back K steps, left-padded at the
-episode start. That matches evaluation, where the model always sees the K most recent steps and a short
-history only at the start of an episode. anchor="start" is the HF blog's sampling instead: the drawn
-transition starts the window, which is cut at the episode's end (and left-padded). Sampling is index arithmetic over flat tensors: no per-sample Python.
+A window is anchored at a transition drawn uniformly from all transitions (length-weighted episode
+sampling with a uniform position). anchor="end": the window ends there and reaches back K steps,
+left-padded at the episode start, as the model sees its history at evaluation. anchor="start" (the DT
+paper's code, CORL, the HF blog, and DT's default): the window starts there and is cut at the episode's
+end, left-padded. The two weight steps differently: an end-anchored window never holds an episode's last
+steps early in the window, so those steps appear in fewer windows; a start-anchored one does the same to
+the first steps. On Hopper medium-replay, DT scores higher with start (README, Results). Sampling is index arithmetic over flat tensors: no per-sample Python.
 """
 
 from __future__ import annotations
