@@ -34,8 +34,22 @@ HEAD_LABELS = {
 }
 
 
+def display_command(command: str) -> str:
+    """The command without --work/--json, which only say where a run kept its files."""
+    words, out = command.split(), []
+    skip = False
+    for w in words:
+        if skip:
+            skip = False
+        elif w in ("--work", "--json"):
+            skip = True
+        else:
+            out.append(w)
+    return " ".join(out)
+
+
 def quality_section(q: dict) -> list[str]:
-    commands = sorted({r["command"] for r in q["rows"]})
+    commands = sorted({display_command(r["command"]) for r in q["rows"]})
     out = ["### Quality: Hopper-v5 shared datasets", "",
            f"({fmt_machine(q['machine'])}) Normalized score (D4RL hopper references) of the last model, 10 episodes "
            "at target 3600, mean +/- std over seeds; wall time of one training run on one thread. Produced by:", "",
@@ -53,9 +67,14 @@ def quality_section(q: dict) -> list[str]:
     return out + [""]
 
 
+def relative(path: str) -> str:
+    p = Path(path)
+    return str(p.relative_to(ROOT)) if p.is_absolute() and p.is_relative_to(ROOT) else path
+
+
 def plan_section(plan: dict) -> list[str]:
     out = [f"`python bench/plan_throughput.py --model MODEL` ({fmt_machine(plan['machine'])}, {plan['threads']} "
-           f"thread, TT `{plan['model']}`, n_expand {plan['n_expand']}, window {plan['plan_window']} transitions, "
+           f"thread, TT `{relative(plan['model'])}`, n_expand {plan['n_expand']}, window {plan['plan_window']} transitions, "
            "Hopper-v5, one env, planning the same states both ways):", "",
            "| beam | horizon | context transitions | cached ms / env step | uncached ms / env step | speedup | "
            "same actions |", "|---|---|---|---|---|---|---|"]
