@@ -75,3 +75,14 @@ def write_json(path: str | None, payload: dict[str, Any]) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(payload, indent=2))
     print(f"wrote {path}")
+
+
+def merge_rows(path: str | Path, rows: list[dict[str, Any]]) -> None:
+    """Merge result rows into a JSON file of rows, one per (dataset, head, seed, steps); newer rows win."""
+    path = Path(path)
+    old = json.loads(path.read_text())["rows"] if path.is_file() else []
+    key = lambda r: (r["dataset"], r["head"], r["seed"], r["steps"])  # noqa: E731
+    merged = {key(r): r for r in old}
+    merged.update({key(r): r for r in rows})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"machine": machine(), "rows": sorted(merged.values(), key=key)}, indent=2))

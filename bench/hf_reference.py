@@ -22,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import RESULTS, dataset_path, hf_decision_transformer, machine  # noqa: E402
+from common import RESULTS, dataset_path, hf_decision_transformer, merge_rows  # noqa: E402
 from eval_throughput import hf_blog_loop  # noqa: E402
 
 from seqrl.data.importers import load_d4rl_hdf5  # noqa: E402
@@ -116,12 +116,7 @@ def main() -> None:
         row = train_and_eval(args.dataset, seed, args.steps, args.warmup, args.episodes, args.target)
         row["command"] = command
         print(json.dumps(row), flush=True)
-        path = Path(args.json)  # merge after every seed, so a killed run keeps the seeds it finished
-        old = json.loads(path.read_text())["rows"] if path.is_file() else []
-        key = lambda r: (r["dataset"], r["head"], r["seed"], r["steps"])  # noqa: E731
-        merged = {key(r): r for r in old}
-        merged[key(row)] = row
-        path.write_text(json.dumps({"machine": machine(), "rows": sorted(merged.values(), key=key)}, indent=2))
+        merge_rows(args.json, [row])  # after every seed, so a killed run keeps the seeds it finished
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, ROOT, dataset_path, machine  # noqa: E402
+from common import RESULTS, ROOT, dataset_path, merge_rows  # noqa: E402
 
 HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps)
     "dt": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start"],  # DT's default windows
@@ -96,13 +96,7 @@ def main() -> None:
     command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])
     for r in rows:
         r["command"] = command
-    path = Path(args.json)
-    old = json.loads(path.read_text())["rows"] if path.is_file() else []
-    key = lambda r: (r["dataset"], r["head"], r["seed"], r["steps"])  # noqa: E731
-    merged = {key(r): r for r in old}
-    merged.update({key(r): r for r in rows})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"machine": machine(), "rows": sorted(merged.values(), key=key)}, indent=2))
+    merge_rows(args.json, rows)
     print(f"{'dataset':<26} {'head':<6} {'steps':>6} {'seeds':>5} {'normalized':>16} {'train min':>9}")
     for d in args.datasets:
         for h in args.heads:
@@ -110,7 +104,7 @@ def main() -> None:
             ns = np.array([r["normalized_score"] for r in cell])
             print(f"{d:<26} {h:<6} {cell[0]['steps']:>6} {len(cell):>5} {ns.mean():>9.1f} +/- {ns.std():>4.1f} "
                   f"{np.mean([r['train_seconds'] for r in cell]) / 60:>9.1f}")
-    print(f"wrote {path}")
+    print(f"wrote {args.json}")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ left-padded at the episode start, as the model sees its history at evaluation. a
 paper's code, CORL, the HF blog, and DT's default): the window starts there and is cut at the episode's
 end, left-padded. The two weight steps differently: an end-anchored window never holds an episode's last
 steps early in the window, so those steps appear in fewer windows; a start-anchored one does the same to
-the first steps. On Hopper medium-replay, DT scores higher with start (README, Results). Sampling is index arithmetic over flat tensors: no per-sample Python.
+the first steps. On Hopper medium-replay, DT scores higher with start (README, Results). Sampling is
+index arithmetic over flat tensors: no per-sample Python.
 """
 
 from __future__ import annotations

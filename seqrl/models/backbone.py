@@ -9,6 +9,16 @@ from torch import nn
 from transformers import GPT2Config, GPT2Model
 from transformers.utils import logging as hf_logging
 
+from seqrl.errors import SeqrlError
+
+
+def check_backbone(embed_dim: int, n_head: int, dropout: float) -> None:
+    """One-line errors for GPT-2 settings every transformer head shares."""
+    if embed_dim < 1 or n_head < 1 or embed_dim % n_head:
+        raise SeqrlError(f"--embed-dim ({embed_dim}) must be a positive multiple of --n-head ({n_head})")
+    if not 0 <= dropout < 1:
+        raise SeqrlError(f"--dropout must be in [0, 1); got {dropout}")
+
 
 def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, activation: str,
                   n_positions: int, attn_dropout: Optional[float] = None) -> GPT2Model:
@@ -23,8 +33,8 @@ def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, act
     try:
         cfg = GPT2Config(vocab_size=1, n_positions=n_positions, n_embd=embed_dim, n_layer=n_layer, n_head=n_head,
                          n_inner=4 * embed_dim, activation_function=activation, resid_pdrop=dropout,
-                         embd_pdrop=dropout, attn_pdrop=dropout if attn_dropout is None else attn_dropout, bos_token_id=None, eos_token_id=None,
-                         use_cache=False)
+                         embd_pdrop=dropout, attn_pdrop=dropout if attn_dropout is None else attn_dropout,
+                         bos_token_id=None, eos_token_id=None, use_cache=False)
         cfg._attn_implementation = "sdpa"
         gpt = GPT2Model(cfg)
         gpt.wte.weight.requires_grad_(False)  # tokens arrive embedded; an unused trainable table breaks DDP

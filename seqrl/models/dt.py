@@ -14,7 +14,7 @@ from seqrl.data.spec import DataSpec
 from seqrl.data.windows import Batch
 from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
-from seqrl.models.backbone import gpt2_backbone, gpt2_init, run_backbone
+from seqrl.models.backbone import check_backbone, gpt2_backbone, gpt2_init, run_backbone
 
 
 @dataclass(frozen=True)
@@ -39,12 +39,9 @@ class DTConfig:
     def __post_init__(self) -> None:
         from transformers.activations import ACT2FN
 
-        if self.embed_dim < 1 or self.n_head < 1 or self.embed_dim % self.n_head:
-            raise SeqrlError(f"--embed-dim ({self.embed_dim}) must be a positive multiple of --n-head ({self.n_head})")
+        check_backbone(self.embed_dim, self.n_head, self.dropout)
         if self.n_layer < 1 or self.context_len < 1:
             raise SeqrlError("--n-layer and --context-len must be >= 1")
-        if not 0 <= self.dropout < 1:
-            raise SeqrlError(f"--dropout must be in [0, 1); got {self.dropout}")
         if self.return_scale <= 0:
             raise SeqrlError(f"--return-scale must be > 0; got {self.return_scale}")
         if self.activation not in ACT2FN:

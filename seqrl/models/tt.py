@@ -23,7 +23,7 @@ from seqrl.data.spec import DataSpec
 from seqrl.data.tokenizers import Discretizer
 from seqrl.data.windows import Batch, FlatEpisodes
 from seqrl.errors import SeqrlError
-from seqrl.models.backbone import gpt2_backbone, gpt2_init
+from seqrl.models.backbone import check_backbone, gpt2_backbone, gpt2_init
 from seqrl.models.dt import HeadOutput
 
 
@@ -76,8 +76,7 @@ class TTConfig:
     """Planner: drop the least likely action bins that together hold this much probability (0: none)."""
 
     def __post_init__(self) -> None:
-        if self.embed_dim < 1 or self.n_head < 1 or self.embed_dim % self.n_head:
-            raise SeqrlError(f"--embed-dim ({self.embed_dim}) must be a positive multiple of --n-head ({self.n_head})")
+        check_backbone(self.embed_dim, self.n_head, self.dropout)
         for name in ("n_layer", "context_len", "num_bins", "beam_width", "horizon", "n_expand", "plan_window",
                      "k_obs"):
             if getattr(self, name) < 1:
@@ -87,9 +86,8 @@ class TTConfig:
                              f"and --plan-context ({self.plan_context}) must be >= 0")
         if self.discretization not in ("quantile", "uniform"):
             raise SeqrlError(f"--discretization must be quantile or uniform; got {self.discretization!r}")
-        if not (0 <= self.dropout < 1 and 0 <= self.attn_dropout < 1 and 0 <= self.cdf_act < 1
-                and 0 < self.discount <= 1):
-            raise SeqrlError("--dropout, --attn-dropout and --cdf-act must lie in [0, 1), --discount in (0, 1]")
+        if not (0 <= self.attn_dropout < 1 and 0 <= self.cdf_act < 1 and 0 < self.discount <= 1):
+            raise SeqrlError("--attn-dropout and --cdf-act must lie in [0, 1), --discount in (0, 1]")
         if self.k_act < 0 or min(self.action_weight, self.reward_weight, self.value_weight) < 0:
             raise SeqrlError("--k-act and the loss weights must be >= 0")
 
@@ -221,9 +219,8 @@ class TrajectoryTransformer(nn.Module):
         logits = self.logits(inp, 0, positions, self.attention_mask(index, index, valid[:, :-1]))
         ce = F.cross_entropy(logits.float().reshape(-1, self.cfg.num_bins), target.reshape(-1), reduction="none")
         m = (valid[:, 1:] & valid[:, :-1]).reshape(-1).float()
-        w = self.column_weights[(index + 1) % d].repeat(len(tokens)) * m
-        loss = (ce * w).sum() / m.sum().clamp(min=1)
-        cols = ((index + 1) % d).repeat(len(tokens))
+        cols = ((index + 1) % d).repeat(len(tokens))  # the column each target token belongs to
+        loss = (ce * self.column_weights[cols] * m).sum() / m.sum().clamp(min=1)
         act = (cols >= self.spec.obs_dim) & (cols < self.spec.obs_dim + self.spec.act_dim)
         metrics = {"action_ce": (ce * m * act).sum().detach() / (m * act).sum().clamp(min=1),
                    "value_ce": (ce * m * (cols == d - 1)).sum().detach() / (m * (cols == d - 1)).sum().clamp(min=1)}
