@@ -86,6 +86,8 @@ def test_resume_cli_continues(trained, tmp_path):
     (["diagnose", "--env", "seqrl/Gamble-v0", "--relabel", "magic", "--out", "/tmp/seqrl-never"], "--relabel takes"),
     (["train", "--algo", "tt", "--dataset", "x.hdf5", "--plan-window", "20"], "cannot exceed --context-len"),
     (["train", "--algo", "tt", "--dataset", "x.hdf5", "--discretization", "log"], "quantile or uniform"),
+    (["train", "--algo", "tt", "--dataset", "x.hdf5", "--attn-dropout", "1.5"], "--attn-dropout and --cdf-act"),
+    (["train", "--dataset", "x.hdf5", "--window-anchor", "middle"], "--window-anchor must be one of end, start"),
     (["diagnose", "--env", "seqrl/Gamble-v0", "--env-kwargs", '{"arms": [[[0.5, 1]]]}', "--out", "/tmp/seqrl-never"],
      "sum to 1"),
 ])
@@ -116,6 +118,8 @@ def test_trajectory_transformer_trains_and_plans_from_the_cli(reacher_data, tmp_
     assert [r["target"] for r in json.loads((tmp_path / "sweep" / "sweep.json").read_text())["rows"]] == [1, 2]
     r = seqrl("eval", str(out), "--episodes", "1", "--plan-window", "9")  # beyond the trained context
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "--plan-window" in r.stderr
+    r = seqrl("eval", str(out), "--episodes", "1", "--beam-width", "0")
+    assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1 and "--beam-width must be >= 1" in r.stderr
     r = seqrl("eval", str(out), "--episodes", "1", "--hold-target")
     assert r.returncode != 0 and "does not apply to a tt model" in r.stderr
 
