@@ -95,13 +95,16 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
         out += [f"`python bench/train_throughput.py --json bench/results/train_throughput.json` "
                 f"({fmt_machine(train['machine'])}, {train['threads']} thread, DT paper config, batch "
                 f"{train['batch_size']}, median of {len(train['all_rates']['hf_fp32'])} alternating runs):", "",
-                "| training step | steps/s | ms/step | GFLOP/s | vs HF |", "|---|---|---|---|---|"]
+                "| training step | steps/s | ms/step | GFLOP/step executed | GFLOP/s | vs HF |",
+                "|---|---|---|---|---|---|"]
         for k, label in (("hf_fp32", "transformers DecisionTransformerModel, fp32"), ("seqrl_fp32", "seqrl DT, fp32"),
                          ("seqrl_bf16", "seqrl DT, bf16 autocast")):
-            out.append(f"| {label} | {s[k]:.2f} | {1000 / s[k]:.0f} | {train['achieved_gflops'][k]:.0f} | "
+            out.append(f"| {label} | {s[k]:.2f} | {1000 / s[k]:.0f} | {train['executed_gflop_per_step'][k]:.1f} | "
+                       f"{train['achieved_gflops'][k]:.0f} | "
                        f"{s[k] / s['hf_fp32']:.2f}x |")
-        out += ["", f"Work per step {train['gflop_per_step']:.1f} GFLOP; a 256x256 fp32 GEMM runs at "
-                f"{train['gemm_256_gflops']:.0f} GFLOP/s on the same core.", ""]
+        out += ["", f"The model's work per step is {train['gflop_per_step']:.1f} GFLOP; seqrl's last block computes "
+                "only the state tokens the loss reads, and its dropout draws 16 random bits per element. A "
+                f"256x256 fp32 GEMM runs at {train['gemm_256_gflops']:.0f} GFLOP/s on the same core.", ""]
     if ev:
         out += [f"`python bench/eval_throughput.py --json bench/results/eval_throughput.json` "
                 f"({fmt_machine(ev['machine'])}, Hopper-v5, {ev['model']}):", "",

@@ -24,11 +24,17 @@ from seqrl.models.dt import DecisionTransformer, DTConfig  # noqa: E402
 from seqrl.training import make_spec, param_groups  # noqa: E402
 
 
-def flops_per_step(cfg: DTConfig, batch: int) -> float:
-    """Matmul FLOPs of forward + backward (3x forward) for one DT step."""
+def flops_per_step(cfg: DTConfig, batch: int, pruned: bool = False) -> float:
+    """Matmul FLOPs of forward + backward (3x forward) for one DT step.
+
+    pruned: what seqrl executes, whose last block computes queries, attention output and MLP only at the
+    K state tokens (the ones the loss reads); the full count is the model's work, as HF computes it.
+    """
     h, t = cfg.embed_dim, 3 * cfg.context_len
-    per_layer = 2 * t * (4 * h * h + 8 * h * h) + 2 * 2 * t * t * h  # qkv+proj, mlp; scores and values
-    return 3 * batch * cfg.n_layer * per_layer
+    full = 2 * t * (3 * h * h + h * h + 8 * h * h) + 2 * 2 * t * t * h  # qkv, proj, mlp; scores and values
+    tq = cfg.context_len
+    last = 2 * t * 2 * h * h + 2 * tq * (h * h + h * h + 8 * h * h) + 2 * 2 * tq * t * h if pruned else full
+    return 3 * batch * ((cfg.n_layer - 1) * full + last)
 
 
 def main() -> None:
@@ -98,21 +104,22 @@ def main() -> None:
     med = {k: statistics.median(v) for k, v in rates.items()}
     gemm = gemm_gflops()
     work = flops_per_step(cfg, args.batch_size)
+    done = {k: flops_per_step(cfg, args.batch_size, pruned=k.startswith("seqrl")) for k in runs}  # executed
     result = {
         "machine": machine(), "dataset": args.dataset, "batch_size": args.batch_size, "threads": args.threads,
         "steps_per_s": med, "all_rates": rates,
         "speedup_vs_hf_fp32": med["seqrl_fp32"] / med["hf_fp32"],
         "speedup_bf16_vs_hf_fp32": med["seqrl_bf16"] / med["hf_fp32"],
-        "gflop_per_step": work / 1e9,
-        "achieved_gflops": {k: v * work / 1e9 for k, v in med.items()},
+        "gflop_per_step": work / 1e9, "executed_gflop_per_step": {k: v / 1e9 for k, v in done.items()},
+        "achieved_gflops": {k: v * done[k] / 1e9 for k, v in med.items()},
         "gemm_256_gflops": gemm, "peak_rss_mb": peak_rss_mb(),
     }
-    print(f"{'run':<12} {'steps/s':>8} {'ms/step':>8} {'GFLOP/s':>8}")
+    print(f"{'run':<12} {'steps/s':>8} {'ms/step':>8} {'GFLOP/step':>10} {'GFLOP/s':>8}")
     for k, v in med.items():
-        print(f"{k:<12} {v:>8.2f} {1000 / v:>8.1f} {v * work / 1e9:>8.1f}")
+        print(f"{k:<12} {v:>8.2f} {1000 / v:>8.1f} {done[k] / 1e9:>10.1f} {v * done[k] / 1e9:>8.1f}")
     print(f"seqrl fp32 / HF fp32: {result['speedup_vs_hf_fp32']:.2f}x   seqrl bf16 / HF fp32: "
           f"{result['speedup_bf16_vs_hf_fp32']:.2f}x   (256x256 fp32 GEMM: {gemm:.0f} GFLOP/s; "
-          f"{work / 1e9:.1f} GFLOP/step)   peak RSS {result['peak_rss_mb']:.0f} MB")
+          f"the model: {work / 1e9:.1f} GFLOP/step)   peak RSS {result['peak_rss_mb']:.0f} MB")
     write_json(args.json, result)
 
 

@@ -10,7 +10,7 @@ All beams of all envs run in one batched forward per token. The model sees a win
 plan_window * D - 1 tokens, cropped by whole transitions as the sequence grows (the paper's rule).
 `TokenWindow` runs it with a key/value cache: it feeds only the new token while the window start stays
 put and recomputes the window in one batched pass when it moves, so the cached path computes exactly
-what the uncached one (`use_cache=False`: the transformers forward over the whole window every token)
+what the uncached one (`use_cache=False`: the full GPT-2 forward over the whole window every token)
 computes. With the paper's window (5 transitions) the window moves once per imagined transition, which
 bounds the cache's gain to about D * window / (window + D) (~13x for Hopper).
 """

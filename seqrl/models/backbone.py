@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from transformers import GPT2Config, GPT2Model
 from transformers.utils import logging as hf_logging
@@ -24,9 +25,9 @@ def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, act
                   n_positions: int, attn_dropout: Optional[float] = None) -> GPT2Model:
     """GPT-2 blocks as the DT paper and Hugging Face use them (inner size 4x embed).
 
-    DT carries token order in the causal mask and its own timestep embedding: it passes position_ids
-    of zeros, so GPT-2's learned position table reduces to one learned bias vector; TT passes real
-    positions. attn_dropout defaults to dropout.
+    DT carries token order in the causal mask and its own timestep embedding: every token takes
+    position 0, so GPT-2's learned position table reduces to one learned bias vector; TT uses real
+    positions. attn_dropout defaults to dropout. The heads run it through gpt2_forward() below.
     """
     verbosity = hf_logging.get_verbosity()
     hf_logging.set_verbosity_error()  # vocab_size=1 makes GPT2Config warn about its default bos/eos ids
@@ -43,10 +44,80 @@ def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, act
         hf_logging.set_verbosity(verbosity)
 
 
-def run_backbone(gpt: GPT2Model, tokens: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-    """tokens: [B, L, H] embedded; attention_mask: [B, L] (1 = valid) -> hidden states [B, L, H]."""
-    position_ids = torch.zeros(tokens.shape[:2], dtype=torch.long, device=tokens.device)
-    return gpt(inputs_embeds=tokens, attention_mask=attention_mask, position_ids=position_ids).last_hidden_state
+def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Inverted dropout at rate round(p * 2**16) / 2**16 (within 8e-6 of p), from 16 random bits per element.
+
+    torch's CPU dropout draws one Bernoulli variate per element (~5.6 ns each here); slicing 64-bit words
+    into four 16-bit lanes draws a quarter as many, and a DT training step ~8% faster. Uses (and advances)
+    the global torch generator, so seeded runs and resumed runs repeat exactly.
+    """
+    if not training or p == 0:
+        return x
+    drop = round(p * 65536)
+    words = torch.empty((x.numel() + 3) // 4, dtype=torch.int64, device=x.device).random_(-2**63, 2**63 - 1)
+    lanes = words.view(torch.int16)[: x.numel()].view(x.shape)  # uniform on [-2**15, 2**15)
+    keep = (lanes >= drop - 32768).to(x.dtype).mul_(65536 / (65536 - drop))
+    return x * keep
+
+
+def causal_mask(attention_mask: torch.Tensor) -> torch.Tensor:
+    """[B, L] (1 = valid) -> [B, 1, L, L] bool (True = may attend): causal over valid keys.
+
+    A query with no valid key (left padding) attends to itself, so attention stays finite; valid
+    queries always see themselves, so this changes nothing they compute.
+    """
+    n = attention_mask.shape[1]
+    causal = torch.ones(n, n, dtype=torch.bool, device=attention_mask.device).tril()
+    eye = torch.eye(n, dtype=torch.bool, device=attention_mask.device)
+    return (causal & attention_mask.bool()[:, None, :] | eye)[:, None]
+
+
+def _block(block: nn.Module, x: torch.Tensor, allowed: torch.Tensor, queries: Optional[torch.Tensor],
+           training: bool) -> torch.Tensor:
+    """One GPT2Block's computation (pre-LN attention + MLP) with its own weights; outputs at `queries` only."""
+    attn, mlp = block.attn, block.mlp
+    b, n, h = x.shape
+    heads, hd = attn.num_heads, attn.head_dim
+    y = block.ln_1(x)
+    weight, bias = attn.c_attn.weight, attn.c_attn.bias  # Conv1D: y @ weight + bias, weight [H, 3H]
+    if queries is None:
+        q, k, v = attn.c_attn(y).split(h, dim=2)
+    else:  # keys/values for every token, queries (and all that follows) for the wanted ones
+        k, v = torch.addmm(bias[h:], y.reshape(-1, h), weight[:, h:]).view(b, n, 2 * h).split(h, dim=2)
+        x = x[:, queries]
+        q = torch.addmm(bias[:h], y[:, queries].reshape(-1, h), weight[:, :h]).view(b, -1, h)
+    nq = q.shape[1]
+    q = q.view(b, nq, heads, hd).transpose(1, 2)  # [B, heads, Lq, hd]
+    k, v = (t.view(b, n, heads, hd).transpose(1, 2) for t in (k, v))  # [B, heads, L, hd]
+    p_attn = attn.attn_dropout.p if training else 0.0
+    if p_attn > 0:  # CPU's fused attention has no dropout: the math, with the fast dropout above
+        scores = (q @ k.transpose(-1, -2)) * attn.scaling
+        weights = scores.masked_fill(~allowed, torch.finfo(scores.dtype).min).softmax(-1)
+        o = dropout(weights, p_attn, training) @ v
+    else:
+        o = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, scale=attn.scaling)
+    x = x + dropout(attn.c_proj(o.transpose(1, 2).reshape(b, nq, h)), attn.resid_dropout.p, training)
+    return x + dropout(mlp.c_proj(mlp.act(mlp.c_fc(block.ln_2(x)))), mlp.dropout.p, training)
+
+
+def gpt2_forward(
+    gpt: GPT2Model,
+    x: torch.Tensor,  # [B, L, H] embedded tokens, position embedding added
+    allowed: torch.Tensor,  # [B, 1, L, L] bool, True = may attend (causal_mask() or a head's own)
+    queries: Optional[torch.Tensor] = None,  # [Lq] int64 positions whose outputs are wanted (default: all)
+) -> torch.Tensor:
+    """The transformers GPT-2 stack's computation over its own weights.  -> [B, Lq, H] after ln_f.
+
+    Tests check it against GPT2Model's forward. Two things make it faster to train: the last block
+    computes queries, attention output and MLP only at `queries` (DT reads 1 token in 3), and dropout
+    draws 16 bits per element. Dropout follows gpt.training.
+    """
+    x = dropout(x, gpt.drop.p, gpt.training)
+    last = len(gpt.h) - 1
+    for i, block in enumerate(gpt.h):
+        q = queries if i == last else None
+        x = _block(block, x, allowed if q is None else allowed[:, :, q], q, gpt.training)
+    return gpt.ln_f(x)
 
 
 def gpt2_init(module: nn.Module, std: float = 0.02) -> None:

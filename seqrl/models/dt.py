@@ -14,7 +14,7 @@ from seqrl.data.spec import DataSpec
 from seqrl.data.windows import Batch
 from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
-from seqrl.models.backbone import check_backbone, gpt2_backbone, gpt2_init, run_backbone
+from seqrl.models.backbone import causal_mask, check_backbone, gpt2_backbone, gpt2_forward, gpt2_init
 
 
 @dataclass(frozen=True)
@@ -91,18 +91,20 @@ class DecisionTransformer(nn.Module):
         returns_to_go: torch.Tensor,  # [B, K] raw
         timesteps: torch.Tensor,  # [B, K] int64
         attention_mask: torch.Tensor,  # [B, K] 1 = valid
+        last_only: bool = False,
     ) -> torch.Tensor:
-        """Output at each state token, the one that predicts a_t.  -> [B, K, H]"""
+        """Output at each state token, the one that predicts a_t.  -> [B, K, H] (or [B, 1, H]: last_only)"""
         b, k = attention_mask.shape
         s = (observations - self.state_mean) / self.state_std
         r = (returns_to_go / self.cfg.return_scale).unsqueeze(-1)
         a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.units.to_unit(actions))
         time = self.embed_timestep(timesteps.clamp(0, self.spec.max_ep_len - 1))
         tokens = torch.stack([self.embed_return(r) + time, self.embed_state(s) + time, a + time], dim=2)  # [B, K, 3, H]
-        tokens = self.embed_ln(tokens.reshape(b, 3 * k, -1))
-        mask = attention_mask.repeat_interleave(3, dim=1)  # [B, 3K]
-        hidden = run_backbone(self.gpt, tokens, mask)  # [B, 3K, H]
-        return hidden.reshape(b, k, 3, -1)[:, :, 1]
+        # order lives in the mask and the timestep embedding: every token takes GPT-2's position 0 (a bias)
+        tokens = self.embed_ln(tokens.reshape(b, 3 * k, -1)) + self.gpt.wpe.weight[0]  # [B, 3K, H]
+        allowed = causal_mask(attention_mask.repeat_interleave(3, dim=1))  # [B, 1, 3K, 3K]
+        states = torch.arange(3 * k - 2 if last_only else 1, 3 * k, 3, device=tokens.device)  # s_t tokens
+        return gpt2_forward(self.gpt, tokens, allowed, queries=states)
 
     def action_output(self, hidden: torch.Tensor) -> torch.Tensor:
         """[B, K, H] -> unit actions [B, K, act_dim] (tanh) or logits [B, K, num_actions]."""
@@ -131,7 +133,7 @@ class DecisionTransformer(nn.Module):
     ) -> torch.Tensor:
         """Action for the last step of each window: raw continuous [B, act_dim] or ints [B] (greedy)."""
         out = self.action_output(self.hidden_states(observations, actions, returns_to_go, timesteps,
-                                                    attention_mask)[:, -1])
+                                                    attention_mask, last_only=True)[:, -1])
         return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
 
 

@@ -23,7 +23,7 @@ from seqrl.data.spec import DataSpec
 from seqrl.data.tokenizers import Discretizer
 from seqrl.data.windows import Batch, FlatEpisodes
 from seqrl.errors import SeqrlError
-from seqrl.models.backbone import check_backbone, gpt2_backbone, gpt2_init
+from seqrl.models.backbone import check_backbone, gpt2_backbone, gpt2_forward, gpt2_init
 from seqrl.models.dt import HeadOutput
 
 
@@ -165,8 +165,7 @@ class TrajectoryTransformer(nn.Module):
     ) -> torch.Tensor:
         """Next-token logits over the N bins of the column each position predicts.  -> [R, L, N]"""
         cols = torch.arange(start, start + tokens.shape[1], device=tokens.device) % self.transition_dim  # [L]
-        out = self.gpt(inputs_embeds=self._embed(tokens, cols), attention_mask=mask,
-                       position_ids=positions).last_hidden_state  # [R, L, H]
+        out = gpt2_forward(self.gpt, self._embed(tokens, cols) + self.gpt.wpe(positions), mask)  # [R, L, H]
         return self._project(out, cols)
 
     def cached_logits(
@@ -178,7 +177,7 @@ class TrajectoryTransformer(nn.Module):
         kv: "KVBuffer",  # keys/values of the earlier positions; the new ones are written into it
     ) -> torch.Tensor:
         """logits() for inference with a key/value cache, through the same GPT-2 blocks' weights.
-        (The planner's fast path; tests check it against logits(), the transformers forward.)  -> [R, L, N]"""
+        (The planner's fast path; tests check it against logits() and GPT2Model's own forward.)  -> [R, L, N]"""
         if self.training:
             raise RuntimeError("cached_logits is for inference: call model.eval() (it runs no dropout)")
         r, n = tokens.shape

@@ -1,0 +1,99 @@
+"""seqrl's GPT-2 forward against transformers' GPT2Model, and its dropout."""
+
+import pytest
+import torch
+
+from seqrl.models.backbone import causal_mask, dropout, gpt2_backbone, gpt2_forward
+
+
+def _model(dropout_p: float = 0.0, seed: int = 0):
+    torch.manual_seed(seed)
+    gpt = gpt2_backbone(16, n_layer=3, n_head=2, dropout=dropout_p, activation="relu", n_positions=12)
+    for p in gpt.parameters():  # GPT-2's init leaves LayerNorms at 1/0 and biases at 0: make every weight count
+        p.data.normal_(0, 0.3)
+    return gpt
+
+
+def _hf(gpt, x, positions, mask4d):
+    return gpt(inputs_embeds=x, attention_mask=mask4d, position_ids=positions).last_hidden_state
+
+
+@pytest.mark.parametrize("padding", ["right", "left"])
+def test_forward_equals_transformers_gpt2(padding):
+    gpt = _model().eval()
+    b, n = 3, 12
+    x = torch.randn(b, n, 16)
+    valid = torch.ones(b, n, dtype=torch.int64)
+    if padding == "right":
+        valid[1, 9:] = 0
+        valid[2, 4:] = 0
+    else:
+        valid[1, :3] = 0
+        valid[2, :8] = 0
+    positions = torch.arange(n).expand(b, n)
+    allowed = causal_mask(valid)
+    with torch.no_grad():
+        ref = _hf(gpt, x, positions, allowed)
+        ours = gpt2_forward(gpt, x + gpt.wpe(positions), allowed)
+        sub = gpt2_forward(gpt, x + gpt.wpe(positions), allowed, queries=torch.tensor([1, 4, 7, 10]))
+    keep = valid.bool()
+    assert torch.allclose(ours[keep], ref[keep], atol=1e-5)
+    assert torch.isfinite(ours).all()
+    assert torch.allclose(sub, ours[:, [1, 4, 7, 10]], atol=1e-6)  # the last block's query subset
+
+
+def test_forward_takes_a_head_own_mask():
+    gpt = _model(seed=1).eval()
+    n = 10
+    allowed = torch.ones(n, n, dtype=torch.bool).tril()
+    allowed[:, 4] = False  # a key nobody sees (TT's value tokens)
+    allowed |= torch.eye(n, dtype=torch.bool)
+    allowed = allowed.expand(2, 1, n, n)
+    x = torch.randn(2, n, 16)
+    positions = torch.arange(n).expand(2, n)
+    with torch.no_grad():
+        assert torch.allclose(gpt2_forward(gpt, x + gpt.wpe(positions), allowed), _hf(gpt, x, positions, allowed),
+                              atol=1e-5)
+
+
+def test_causal_mask_by_hand():
+    m = causal_mask(torch.tensor([[0, 1, 1]]))[0, 0]
+    expected = torch.tensor([[True, False, False],  # a padded query with no valid key sees itself
+                             [False, True, False],
+                             [False, True, True]])
+    assert torch.equal(m, expected)
+
+
+def test_dropout_rate_scale_and_gradient():
+    torch.manual_seed(0)
+    x = torch.ones(1_000_000, requires_grad=True)
+    y = dropout(x, 0.1, training=True)
+    kept = y.detach() > 0
+    p_eff = round(0.1 * 65536) / 65536
+    assert abs(1 - kept.float().mean().item() - 0.1) < 0.002  # binomial sd 3e-4
+    assert torch.allclose(y.detach()[kept], torch.full((int(kept.sum()),), 1 / (1 - p_eff)))
+    g = torch.randn_like(x)
+    y.backward(g)
+    assert torch.allclose(x.grad, g * y.detach())  # d(x * mask * scale)/dx = mask * scale, and x = 1
+    z = torch.randn(5, 7)
+    assert dropout(z, 0.1, training=False) is z and dropout(z, 0.0, training=True) is z
+    torch.manual_seed(3)
+    a = dropout(z, 0.5, True)
+    torch.manual_seed(3)
+    assert torch.equal(a, dropout(z, 0.5, True))  # the global generator: seeded runs repeat
+
+
+def test_training_forward_drops_and_repeats():
+    gpt = _model(dropout_p=0.2).train()
+    x = torch.randn(2, 12, 16)
+    allowed = causal_mask(torch.ones(2, 12))
+    torch.manual_seed(5)
+    a = gpt2_forward(gpt, x, allowed)
+    torch.manual_seed(5)
+    b = gpt2_forward(gpt, x, allowed)
+    with torch.no_grad():
+        clean = gpt2_forward(gpt.eval(), x, allowed)
+    assert torch.equal(a, b)
+    assert not torch.allclose(a, clean, atol=1e-3)
+    a.sum().backward()
+    assert all(p.grad is not None for n, p in gpt.named_parameters() if p.requires_grad and "wpe" not in n)
