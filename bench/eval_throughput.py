@@ -101,6 +101,43 @@ def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
     hf.load_state_dict(new, strict=False)
 
 
+def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> dict:
+    """How far two shortcuts move the actions off the exact K-step recompute, on the same histories.
+
+    Rolls num_envs envs `steps` steps with the exact policy, then recomputes every action (a) under bf16
+    autocast from the same windows and (b) as a sliding key/value cache computes it: one pass over the
+    whole history in which each token sees its last 3K-1 tokens, so deeper layers' keys/values of old
+    tokens carry tokens the exact window has dropped. Max |action difference| from step K on, raw units.
+    """
+    envs = [gym.make(env_id) for _ in range(num_envs)]
+    policy = DTPolicy(model, num_envs)
+    obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
+    policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
+    reward, slots, k = np.zeros(num_envs), np.arange(num_envs), model.cfg.context_len
+    windows, hist, exact = [], {"o": [], "a": [], "r": []}, []
+    for _ in range(steps):  # envs that fall keep stepping: the histories stay valid inputs
+        action = policy.act(obs, reward, slots)
+        windows.append([b.clone() for b in (policy.obs, policy.actions, policy.rtg, policy.timesteps, policy.mask)])
+        windows[-1][1][:, -1] = 0  # the window act() saw: the action slot was still empty
+        hist["o"].append(policy.obs[:, -1].clone())
+        hist["a"].append(policy.actions[:, -1].clone())
+        hist["r"].append(policy.rtg[:, -1].clone())
+        exact.append(torch.as_tensor(action, dtype=torch.float32))
+        out = [e.step(a) for e, a in zip(envs, action)]
+        obs, reward = np.stack([o[0] for o in out]), np.array([o[1] for o in out])
+    exact = torch.stack(exact, 1)  # [E, T, act_dim]
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        bf16 = torch.stack([model.act(*w).float() for w in windows], 1)
+    o, a, r = (torch.stack(hist[x], 1) for x in ("o", "a", "r"))
+    with torch.no_grad():
+        h = model.hidden_states(o, a, r, torch.arange(steps).expand(num_envs, steps),
+                                torch.ones(num_envs, steps, dtype=torch.int64), band=3 * k - 1)
+        sliding = model.units.from_unit(model.action_output(h))
+    return {name: {"max_action_diff": float((x - exact)[:, k:].abs().max()),
+                   "median_action_diff": float((x - exact)[:, k:].abs().amax(-1).median())}
+            for name, x in (("bf16_recompute", bf16), ("sliding_kv_cache", sliding))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a trained seqrl DT on Hopper-v5 (default: random weights)")
@@ -136,13 +173,18 @@ def main() -> None:
         "hf_loop": {"env_steps_per_s": hf_rate, "env_step_share": hf_env_share, "env_steps": hf_steps},
         "seqrl": {"env_steps_per_s": rate, "env_step_share": res.env_step_seconds / res.total_seconds,
                   "env_steps": int(sum(res.lengths)), "mean_return": float(np.mean(res.returns))},
-        "speedup_vs_hf_loop": rate / hf_rate, "peak_rss_mb": peak_rss_mb(),
+        "speedup_vs_hf_loop": rate / hf_rate,
+        "fast_path_candidates": fast_path_candidates(model, env_id, 4 if args.quick else 8, 100 if args.quick else 300),
+        "peak_rss_mb": peak_rss_mb(),
     }
     print(f"{'loop':<28} {'env steps/s':>12} {'time in env.step':>17}")
     print(f"{'HF blog (1 env, no cache)':<28} {hf_rate:>12.0f} {100 * hf_env_share:>16.0f}%")
     print(f"{f'seqrl ({args.num_envs} envs, batched)':<28} {rate:>12.0f} "
           f"{100 * result['seqrl']['env_step_share']:>16.0f}%")
     print(f"speedup: {result['speedup_vs_hf_loop']:.1f}x   peak RSS {result['peak_rss_mb']:.0f} MB")
+    for name, d in result["fast_path_candidates"].items():
+        print(f"{name}: actions off the exact recompute by up to {d['max_action_diff']:.1e} "
+              f"(median per step {d['median_action_diff']:.1e}); the bar is 1e-3")
     write_json(args.json, result)
 
 

@@ -113,7 +113,16 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                 f"{100 * ev['hf_loop']['env_step_share']:.0f}% |",
                 f"| seqrl evaluator ({ev['num_envs']} envs, one batched exact forward) | "
                 f"{ev['seqrl']['env_steps_per_s']:.0f} | {100 * ev['seqrl']['env_step_share']:.0f}% |", "",
-                f"Speedup {ev['speedup_vs_hf_loop']:.1f}x.", ""]
+                f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
+        cand = ev.get("fast_path_candidates")
+        if cand:
+            out += ["", "Why the evaluator recomputes each window rather than take a shortcut: on the same "
+                    "histories, from step K on, the shortcuts move the actions off the exact model by",
+                    "", "| shortcut | max abs action difference | median per step |", "|---|---|---|"]
+            out += [f"| {name.replace('_', ' ')} | {d['max_action_diff']:.1e} | {d['median_action_diff']:.1e} |"
+                    for name, d in cand.items()]
+            out += ["", "against the issue's bar of 1e-3."]
+        out += [""]
     if samp:
         out += [f"`python bench/sampler_throughput.py`: {samp['batches_per_s']:,.0f} batches/s on {samp['dataset']} "
                 f"({samp['transitions']:,} transitions), {100 * samp['sampling_share_of_step']:.1f}% of a DT "

@@ -62,6 +62,11 @@ def test_causal_mask_by_hand():
                              [False, True, False],
                              [False, True, True]])
     assert torch.equal(m, expected)
+    banded = causal_mask(torch.ones(1, 4), band=2)[0, 0]
+    assert torch.equal(banded, torch.tensor([[True, False, False, False],
+                                             [True, True, False, False],
+                                             [False, True, True, False],
+                                             [False, False, True, True]]))
 
 
 def test_dropout_rate_scale_and_gradient():

@@ -60,16 +60,19 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     return x * keep
 
 
-def causal_mask(attention_mask: torch.Tensor) -> torch.Tensor:
+def causal_mask(attention_mask: torch.Tensor, band: Optional[int] = None) -> torch.Tensor:
     """[B, L] (1 = valid) -> [B, 1, L, L] bool (True = may attend): causal over valid keys.
 
     A query with no valid key (left padding) attends to itself, so attention stays finite; valid
-    queries always see themselves, so this changes nothing they compute.
+    queries always see themselves, so this changes nothing they compute. band: a query sees at most
+    the `band` latest positions, itself included (what a sliding key/value cache computes).
     """
     n = attention_mask.shape[1]
-    causal = torch.ones(n, n, dtype=torch.bool, device=attention_mask.device).tril()
-    eye = torch.eye(n, dtype=torch.bool, device=attention_mask.device)
-    return (causal & attention_mask.bool()[:, None, :] | eye)[:, None]
+    i = torch.arange(n, device=attention_mask.device)
+    causal = i[None, :] <= i[:, None]  # [L, L]: key <= query
+    if band is not None:
+        causal &= i[None, :] > i[:, None] - band
+    return (causal & attention_mask.bool()[:, None, :] | (i[None, :] == i[:, None]))[:, None]
 
 
 def _block(block: nn.Module, x: torch.Tensor, allowed: torch.Tensor, queries: Optional[torch.Tensor],

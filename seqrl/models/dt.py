@@ -92,8 +92,12 @@ class DecisionTransformer(nn.Module):
         timesteps: torch.Tensor,  # [B, K] int64
         attention_mask: torch.Tensor,  # [B, K] 1 = valid
         last_only: bool = False,
+        band: Optional[int] = None,
     ) -> torch.Tensor:
-        """Output at each state token, the one that predicts a_t.  -> [B, K, H] (or [B, 1, H]: last_only)"""
+        """Output at each state token, the one that predicts a_t.  -> [B, K, H] (or [B, 1, H]: last_only)
+
+        band: each token sees at most this many tokens back (causal_mask); None, as trained, sees the window.
+        """
         b, k = attention_mask.shape
         s = (observations - self.state_mean) / self.state_std
         r = (returns_to_go / self.cfg.return_scale).unsqueeze(-1)
@@ -102,7 +106,7 @@ class DecisionTransformer(nn.Module):
         tokens = torch.stack([self.embed_return(r) + time, self.embed_state(s) + time, a + time], dim=2)  # [B, K, 3, H]
         # order lives in the mask and the timestep embedding: every token takes GPT-2's position 0 (a bias)
         tokens = self.embed_ln(tokens.reshape(b, 3 * k, -1)) + self.gpt.wpe.weight[0]  # [B, 3K, H]
-        allowed = causal_mask(attention_mask.repeat_interleave(3, dim=1))  # [B, 1, 3K, 3K]
+        allowed = causal_mask(attention_mask.repeat_interleave(3, dim=1), band)  # [B, 1, 3K, 3K]
         states = torch.arange(3 * k - 2 if last_only else 1, 3 * k, 3, device=tokens.device)  # s_t tokens
         return gpt2_forward(self.gpt, tokens, allowed, queries=states)
 
