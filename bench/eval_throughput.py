@@ -21,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import hf_decision_transformer, machine, peak_rss_mb, write_json  # noqa: E402
+from common import gemm_gflops, hf_decision_transformer, machine, peak_rss_mb, write_json  # noqa: E402
 
 from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.evaluation.rollout import rollout  # noqa: E402
@@ -101,6 +101,15 @@ def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
     hf.load_state_dict(new, strict=False)
 
 
+def act_flops(cfg: DTConfig) -> float:
+    """Matmul FLOPs of one exact act() per env: the full 3K-token window through every block, except the
+    last block, which needs keys/values of the window and everything else at the last state token only."""
+    h, n = cfg.embed_dim, 3 * cfg.context_len
+    full = 2 * n * 12 * h * h + 2 * 2 * n * n * h  # qkv, proj, 4x MLP; scores and values
+    last = 2 * n * 2 * h * h + 2 * 10 * h * h + 2 * 2 * n * h
+    return (cfg.n_layer - 1) * full + last
+
+
 def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> dict:
     """How far two shortcuts move the actions off the exact K-step recompute, on the same histories.
 
@@ -168,11 +177,21 @@ def main() -> None:
                                                    model.cfg.return_scale, model.cfg.context_len, seed=0)
     res = rollout(DTPolicy(model, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
     rate = sum(res.lengths) / res.total_seconds
+    model_s = res.total_seconds - res.env_step_seconds  # the policy (model and buffers) and the loop
+    flops = act_flops(model.cfg)
+    gemm = gemm_gflops()
+    env_s_per_step = res.env_step_seconds / sum(res.lengths)
+    # if every act() ran at the GEMM rate and nothing else cost time: the exact path's ceiling
+    ceiling = 1 / (env_s_per_step + flops / (gemm * 1e9))
     result = {
         "machine": machine(), "env_id": env_id, "model": args.model or "random weights", "num_envs": args.num_envs,
         "hf_loop": {"env_steps_per_s": hf_rate, "env_step_share": hf_env_share, "env_steps": hf_steps},
         "seqrl": {"env_steps_per_s": rate, "env_step_share": res.env_step_seconds / res.total_seconds,
-                  "env_steps": int(sum(res.lengths)), "mean_return": float(np.mean(res.returns))},
+                  "env_steps": int(sum(res.lengths)), "mean_return": float(np.mean(res.returns)),
+                  "model_mflop_per_env_step": flops / 1e6,
+                  "model_gflops": flops * sum(res.lengths) / model_s / 1e9},
+        "gemm_256_gflops": gemm, "exact_ceiling_env_steps_per_s": ceiling,
+        "exact_ceiling_speedup": ceiling / hf_rate,
         "speedup_vs_hf_loop": rate / hf_rate,
         "fast_path_candidates": fast_path_candidates(model, env_id, 4 if args.quick else 8, 100 if args.quick else 300),
         "peak_rss_mb": peak_rss_mb(),
@@ -182,6 +201,9 @@ def main() -> None:
     print(f"{f'seqrl ({args.num_envs} envs, batched)':<28} {rate:>12.0f} "
           f"{100 * result['seqrl']['env_step_share']:>16.0f}%")
     print(f"speedup: {result['speedup_vs_hf_loop']:.1f}x   peak RSS {result['peak_rss_mb']:.0f} MB")
+    print(f"exact recompute: {flops / 1e6:.0f} MFLOP per env step at {result['seqrl']['model_gflops']:.0f} GFLOP/s "
+          f"(256x256 GEMM: {gemm:.0f}); at GEMM rate with nothing else: {ceiling:.0f} env steps/s = "
+          f"{result['exact_ceiling_speedup']:.1f}x")
     for name, d in result["fast_path_candidates"].items():
         print(f"{name}: actions off the exact recompute by up to {d['max_action_diff']:.1e} "
               f"(median per step {d['median_action_diff']:.1e}); the bar is 1e-3")

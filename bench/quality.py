@@ -1,7 +1,9 @@
 """Quality on the shared Hopper datasets: train each head through the real CLI, evaluate, tabulate.
 
 For each dataset x head x seed: `seqrl train` for a fixed step budget, then `seqrl eval` of the last model,
-10 episodes at the paper's target (3600 for Hopper). Writes bench/results/quality.json (merged with earlier
+10 episodes at the paper's target (3600 for Hopper). Training also evaluates every steps/5 steps (10
+episodes, other episode seeds): the best of those is the "best checkpoint" figure, picked on its own
+episodes, so it is optimistic. Writes bench/results/quality.json (merged with earlier
 runs of other datasets/heads) and prints normalized score mean +/- std over seeds and the wall times.
 
     python bench/quality.py --datasets hopper-medium-replay-v5 --heads dt rvs-r bc bc10 --seeds 0 --jobs 2
@@ -49,14 +51,28 @@ def logged_train_seconds(metrics: Path) -> float:
     return total
 
 
+def best_periodic(metrics: Path) -> tuple[float, int, int] | None:
+    """(best normalized score, its step, number of evaluations) among the periodic evaluations in metrics.jsonl."""
+    evals = [m for m in map(json.loads, metrics.read_text().splitlines()) if "eval/normalized_score" in m]
+    if not evals:
+        return None
+    best = max(evals, key=lambda m: m["eval/normalized_score"])
+    return best["eval/normalized_score"], best["step"], len(evals)
+
+
 def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, target: float, work: Path) -> dict:
     out = work / f"{dataset}-{head}-s{seed}-{steps}"
     seqrl = [sys.executable, "-c", "import sys; from seqrl.cli import main; sys.exit(main(sys.argv[1:]))"]
     t0 = time.perf_counter()
+    every = str(max(1000, steps // 5))
+    # periodic evaluations (10 episodes at the target, on other episode seeds than the final one) give the
+    # "best checkpoint" column; TT's beam search makes them too slow at this budget
+    periodic = [] if head == "tt" else ["--eval-every", every, "--eval-episodes", str(episodes),
+                                        "--eval-target", str(target)]
     if not (out / "checkpoints" / f"step-{steps}").is_dir():
         subprocess.run([*seqrl, "train", "--dataset", str(dataset_path(dataset)), "--out", str(out), "--seed",
                         str(seed), "--steps", str(steps), "--threads", "1", "--log-every", "1000",
-                        "--checkpoint-every", str(max(1000, steps // 5)), "--resume", *HEADS[head]],
+                        "--checkpoint-every", every, "--resume", *periodic, *HEADS[head]],
                        check=True, capture_output=True, text=True, cwd=ROOT)
     train_s = time.perf_counter() - t0
     if train_s < 60:  # trained earlier (same options, e.g. by hand with `seqrl train`): time it from its log
@@ -66,10 +82,14 @@ def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, targe
                     "--threads", "1", "--json", str(out / "bench-eval.json"), *EVAL.get(head, [])],
                    check=True, capture_output=True, text=True, cwd=ROOT)
     (res,) = json.loads((out / "bench-eval.json").read_text())
-    return {"dataset": dataset, "head": head, "seed": seed, "steps": steps, "target": target,
-            "mean_return": res["mean_return"], "std_return": res["std_return"],
-            "normalized_score": res["normalized_score"], "episodes": episodes,
-            "train_seconds": train_s, "eval_seconds": time.perf_counter() - t0}
+    row = {"dataset": dataset, "head": head, "seed": seed, "steps": steps, "target": target,
+           "mean_return": res["mean_return"], "std_return": res["std_return"],
+           "normalized_score": res["normalized_score"], "episodes": episodes,
+           "train_seconds": train_s, "eval_seconds": time.perf_counter() - t0}
+    best = best_periodic(out / "metrics.jsonl")
+    if best:
+        row["best_normalized_score"], row["best_step"], row["periodic_evals"] = best
+    return row
 
 
 def main() -> None:

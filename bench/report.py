@@ -54,17 +54,22 @@ def quality_section(q: dict) -> list[str]:
            f"({fmt_machine(q['machine'])}) Normalized score (D4RL hopper references) of the last model, 10 episodes "
            "at target 3600, mean +/- std over seeds; wall time of one training run on one thread. Produced by:", "",
            *[f"    {c}" for c in commands], "",
-           "| dataset | head | steps | seeds | normalized score | per seed | mean return | train min |",
-           "|---|---|---|---|---|---|---|---|"]
+           "| dataset | head | steps | seeds | normalized score | per seed | mean return | best checkpoint | "
+           "train min |", "|---|---|---|---|---|---|---|---|---|"]
     rows = q["rows"]
     for key in sorted({(r["dataset"], r["head"], r["steps"]) for r in rows}):
         cell = sorted((r for r in rows if (r["dataset"], r["head"], r["steps"]) == key), key=lambda r: r["seed"])
         ns = np.array([r["normalized_score"] for r in cell])
         ret = np.array([r["mean_return"] for r in cell])
+        best = [r["best_normalized_score"] for r in cell if "best_normalized_score" in r]
+        best_text = f"{np.mean(best):.1f} ({len(best)} of {len(cell)} seeds)" if best else "-"
         out.append(f"| {key[0]} | {HEAD_LABELS.get(key[1], key[1])} | {key[2]} | {len(cell)} | "
                    f"{ns.mean():.1f} +/- {ns.std():.1f} | {', '.join(f'{x:.1f}' for x in ns)} | "
-                   f"{ret.mean():.0f} | {np.mean([r['train_seconds'] for r in cell]) / 60:.1f} |")
-    return out + [""]
+                   f"{ret.mean():.0f} | {best_text} | {np.mean([r['train_seconds'] for r in cell]) / 60:.1f} |")
+    return out + ["", "Best checkpoint: the highest of the periodic evaluations during training (every steps/5 "
+                  "steps, 10 episodes on other episode seeds than the final evaluation), mean over the seeds "
+                  "that have them; picked on its own episodes, so optimistic. Runs from before these "
+                  "evaluations show -.", ""]
 
 
 def relative(path: str) -> str:
@@ -114,6 +119,12 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                 f"| seqrl evaluator ({ev['num_envs']} envs, one batched exact forward) | "
                 f"{ev['seqrl']['env_steps_per_s']:.0f} | {100 * ev['seqrl']['env_step_share']:.0f}% |", "",
                 f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
+        if "exact_ceiling_speedup" in ev:
+            sq = ev["seqrl"]
+            out += ["", f"The exact window costs {sq['model_mflop_per_env_step']:.0f} MFLOP per env step, run at "
+                    f"{sq['model_gflops']:.0f} GFLOP/s (a 256x256 GEMM: {ev['gemm_256_gflops']:.0f}). Even at the "
+                    f"GEMM rate with no other cost, the exact path would reach {ev['exact_ceiling_env_steps_per_s']:.0f}"
+                    f" env steps/s, {ev['exact_ceiling_speedup']:.1f}x the HF loop."]
         cand = ev.get("fast_path_candidates")
         if cand:
             out += ["", "Why the evaluator recomputes each window rather than take a shortcut: on the same "
