@@ -86,6 +86,14 @@ def plan_section(plan: dict) -> list[str]:
     for r in plan["settings"]:
         out.append(f"| {r['beam_width']} | {r['horizon']} | {r['plan_context']} | {r['cached_ms_per_step']:.0f} | "
                    f"{r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x | {r['same_actions']} |")
+    if "transition_dim" in plan:
+        w, d = plan["plan_window"], plan["transition_dim"]
+        out += ["", f"The window ({w} transitions of {d} tokens) moves once per imagined transition, and each move "
+                "recomputes it for every beam: per transition the uncached path runs "
+                f"{d} forwards of ~{w * d} tokens, the cached one a {w * d}-token recompute and {d} one-token steps, "
+                f"so the cache's gain is bounded near {w} x {d} / ({w} + 1) = {w * d / (w + 1):.1f}x at this window."]
+    if "peak_rss_mb" in plan:
+        out += ["", f"Peak RSS {plan['peak_rss_mb']:.0f} MB."]
     if "max_logit_difference" in plan:
         out += ["", f"Largest logit difference between the two paths over three transitions of a sliding window: "
                 f"{plan['max_logit_difference']:.1e} (float rounding; the same actions are not guaranteed where a "
@@ -132,8 +140,14 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                     "", "| shortcut | max abs action difference | median per step |", "|---|---|---|"]
             out += [f"| {name.replace('_', ' ')} | {d['max_action_diff']:.1e} | {d['median_action_diff']:.1e} |"
                     for name, d in cand.items()]
-            out += ["", "against the issue's bar of 1e-3."]
+            out += ["", "against a bar of 1e-3 for calling a shortcut exact. (The sliding cache keeps each token's "
+                    "deeper-layer keys/values from when it was computed, while tokens now out of the window were "
+                    "still visible.)"]
         out += [""]
+    rss = {name: d["peak_rss_mb"] for name, d in (("training", train), ("evaluation", ev), ("sampler", samp))
+           if d and "peak_rss_mb" in d}
+    if rss:
+        out += ["Peak RSS of the bench processes: " + ", ".join(f"{k} {v:.0f} MB" for k, v in rss.items()) + ".", ""]
     if samp:
         out += [f"`python bench/sampler_throughput.py`: {samp['batches_per_s']:,.0f} batches/s on {samp['dataset']} "
                 f"({samp['transitions']:,} transitions), {100 * samp['sampling_share_of_step']:.1f}% of a DT "
