@@ -105,13 +105,17 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
     out = ["### Speed", ""]
     if train:
         s = train["steps_per_s"]
-        out += [f"`python bench/train_throughput.py --json bench/results/train_throughput.json` "
+        flags = " --compile" if "seqrl_fp32_compiled" in s else ""
+        out += [f"`python bench/train_throughput.py{flags} --json bench/results/train_throughput.json` "
                 f"({fmt_machine(train['machine'])}, {train['threads']} thread, DT paper config, batch "
                 f"{train['batch_size']}, median of {len(train['all_rates']['hf_fp32'])} alternating runs):", "",
                 "| training step | steps/s | ms/step | GFLOP/step executed | GFLOP/s | vs HF |",
                 "|---|---|---|---|---|---|"]
         for k, label in (("hf_fp32", "transformers DecisionTransformerModel, fp32"), ("seqrl_fp32", "seqrl DT, fp32"),
-                         ("seqrl_bf16", "seqrl DT, bf16 autocast")):
+                         ("seqrl_bf16", "seqrl DT, bf16 autocast"),
+                         ("seqrl_fp32_compiled", "seqrl DT, fp32, torch.compile")):
+            if k not in s:
+                continue
             out.append(f"| {label} | {s[k]:.2f} | {1000 / s[k]:.0f} | {train['executed_gflop_per_step'][k]:.1f} | "
                        f"{train['achieved_gflops'][k]:.0f} | "
                        f"{s[k] / s['hf_fp32']:.2f}x |")

@@ -3,7 +3,7 @@
 Both take the same windows (seqrl's sampler) and do forward, masked-MSE action loss, backward, clip 0.25
 and an AdamW step; runs alternate so drift on the machine hits both alike.
 
-    python bench/train_throughput.py [--steps 30] [--repeats 5] [--threads 1] [--json FILE]
+    python bench/train_throughput.py [--steps 30] [--repeats 5] [--threads 1] [--compile] [--json FILE]
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--compile", action="store_true", help="also time seqrl's step under torch.compile (~80 s)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -64,12 +65,14 @@ def main() -> None:
 
     opts = {"seqrl": optimizer(seqrl_model), "hf": optimizer(hf)}
 
-    def run_seqrl(autocast: bool = False):
+    compiled = torch.compile(seqrl_model) if args.compile else None
+
+    def run_seqrl(autocast: bool = False, compile_: bool = False):
         def go() -> int:
-            opt = opts["seqrl"]
+            opt, model = opts["seqrl"], compiled if compile_ else seqrl_model
             for b in batches:
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-                    loss = seqrl_model(b).loss
+                    loss = model(b).loss
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 torch.nn.utils.clip_grad_norm_(seqrl_model.parameters(), 0.25)
@@ -93,6 +96,8 @@ def main() -> None:
         return len(batches)
 
     runs = {"seqrl_fp32": run_seqrl(False), "hf_fp32": run_hf, "seqrl_bf16": run_seqrl(True)}
+    if args.compile:
+        runs["seqrl_fp32_compiled"] = run_seqrl(False, compile_=True)
     for fn in runs.values():  # warm-up
         fn()
     rates: dict[str, list[float]] = {k: [] for k in runs}
