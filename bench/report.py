@@ -62,7 +62,8 @@ def quality_section(q: dict) -> list[str]:
         ns = np.array([r["normalized_score"] for r in cell])
         ret = np.array([r["mean_return"] for r in cell])
         best = [r["best_normalized_score"] for r in cell if "best_normalized_score" in r]
-        best_text = f"{np.mean(best):.1f} ({len(best)} of {len(cell)} seeds)" if best else "-"
+        best_text = "-" if not best else f"{np.mean(best):.1f}" + (
+            f" ({len(best)} of {len(cell)} seeds)" if len(best) < len(cell) else "")
         out.append(f"| {key[0]} | {HEAD_LABELS.get(key[1], key[1])} | {key[2]} | {len(cell)} | "
                    f"{ns.mean():.1f} +/- {ns.std():.1f} | {', '.join(f'{x:.1f}' for x in ns)} | "
                    f"{ret.mean():.0f} | {best_text} | {np.mean([r['train_seconds'] for r in cell]) / 60:.1f} |")
