@@ -27,9 +27,10 @@ def fmt_machine(m: dict) -> str:
 
 
 HEAD_LABELS = {
-    "dt": "seqrl DT (windows start at the drawn step: the default)", "dt-end": "seqrl DT, `--window-anchor end`",
+    "dt": "seqrl DT (windows start at the drawn step: the default)", "dt-end": "seqrl DT, `--window-anchor end` (earlier forward)",
+    "dt-gpt2model": "seqrl DT, earlier forward (transformers GPT2Model's, torch dropout)",
     "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
-    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
+    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; earlier forward)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
     "bc10": "seqrl 10%BC",
 }
 
@@ -64,7 +65,8 @@ def quality_section(q: dict) -> list[str]:
         best = [r["best_normalized_score"] for r in cell if "best_normalized_score" in r]
         best_text = "-" if not best else f"{np.mean(best):.1f}" + (
             f" ({len(best)} of {len(cell)} seeds)" if len(best) < len(cell) else "")
-        out.append(f"| {key[0]} | {HEAD_LABELS.get(key[1], key[1])} | {key[2]} | {len(cell)} | "
+        out.append(f"| {key[0]} | {HEAD_LABELS.get(key[1], key[1])} | {key[2]} | "
+                   f"{', '.join(str(r['seed']) for r in cell)} | "
                    f"{ns.mean():.1f} +/- {ns.std():.1f} | {', '.join(f'{x:.1f}' for x in ns)} | "
                    f"{ret.mean():.0f} | {best_text} | {np.mean([r['train_seconds'] for r in cell]) / 60:.1f} |")
     return out + ["", "Best checkpoint: the highest of the periodic evaluations during training (every steps/5 "
