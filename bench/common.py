@@ -55,6 +55,20 @@ def gemm_gflops(n: int = 256, iters: int = 200) -> float:
     return 2 * n**3 * iters / (time.perf_counter() - t0) / 1e9
 
 
+def dt_forward_flops(embed_dim: int, n_layer: int, context_len: int, last_queries: int | None = None) -> float:
+    """Matmul FLOPs of one DT forward over a 3K-token window (per window).
+
+    last_queries: how many tokens the last block computes queries, attention output and MLP for (seqrl
+    computes only the tokens it reads: K state tokens in training, 1 when acting); keys and values are
+    computed for all 3K tokens. None: every token in every block, as GPT2Model computes it.
+    """
+    h, n = embed_dim, 3 * context_len
+    full = 2 * n * 12 * h * h + 2 * 2 * n * n * h  # qkv, proj, 4x MLP; scores and values
+    q = n if last_queries is None else last_queries
+    last = 2 * n * 2 * h * h + 2 * q * 10 * h * h + 2 * 2 * q * n * h  # keys/values of all; the rest at q
+    return (n_layer - 1) * full + last
+
+
 def hf_decision_transformer(obs_dim: int, act_dim: int, max_ep_len: int = 1000, embed: int = 128, n_layer: int = 3,
                             n_head: int = 1, dropout: float = 0.1):
     """transformers.DecisionTransformerModel at the DT paper's gym settings (as the HF blog configures it)."""

@@ -21,7 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import gemm_gflops, hf_decision_transformer, machine, peak_rss_mb, write_json  # noqa: E402
+from common import dt_forward_flops, gemm_gflops, hf_decision_transformer, machine, peak_rss_mb, write_json  # noqa: E402
 
 from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.evaluation.rollout import rollout  # noqa: E402
@@ -101,15 +101,6 @@ def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
     hf.load_state_dict(new, strict=False)
 
 
-def act_flops(cfg: DTConfig) -> float:
-    """Matmul FLOPs of one exact act() per env: the full 3K-token window through every block, except the
-    last block, which needs keys/values of the window and everything else at the last state token only."""
-    h, n = cfg.embed_dim, 3 * cfg.context_len
-    full = 2 * n * 12 * h * h + 2 * 2 * n * n * h  # qkv, proj, 4x MLP; scores and values
-    last = 2 * n * 2 * h * h + 2 * 10 * h * h + 2 * 2 * n * h
-    return (cfg.n_layer - 1) * full + last
-
-
 def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> dict:
     """How far two shortcuts move the actions off the exact K-step recompute, on the same histories.
 
@@ -123,23 +114,20 @@ def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int,
     obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
     policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
     reward, slots, k = np.zeros(num_envs), np.arange(num_envs), model.cfg.context_len
-    windows, hist, exact = [], {"o": [], "a": [], "r": []}, []
+    windows, exact = [], []
     for _ in range(steps):  # envs that fall keep stepping: the histories stay valid inputs
         action = policy.act(obs, reward, slots)
         windows.append([b.clone() for b in (policy.obs, policy.actions, policy.rtg, policy.timesteps, policy.mask)])
         windows[-1][1][:, -1] = 0  # the window act() saw: the action slot was still empty
-        hist["o"].append(policy.obs[:, -1].clone())
-        hist["a"].append(policy.actions[:, -1].clone())
-        hist["r"].append(policy.rtg[:, -1].clone())
         exact.append(torch.as_tensor(action, dtype=torch.float32))
         out = [e.step(a) for e, a in zip(envs, action)]
         obs, reward = np.stack([o[0] for o in out]), np.array([o[1] for o in out])
     exact = torch.stack(exact, 1)  # [E, T, act_dim]
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         bf16 = torch.stack([model.act(*w).float() for w in windows], 1)
-    o, a, r = (torch.stack(hist[x], 1) for x in ("o", "a", "r"))
+    o, r = (torch.stack([w[i][:, -1] for w in windows], 1) for i in (0, 2))  # each step's state and target
     with torch.no_grad():
-        h = model.hidden_states(o, a, r, torch.arange(steps).expand(num_envs, steps),
+        h = model.hidden_states(o, exact, r, torch.arange(steps).expand(num_envs, steps),
                                 torch.ones(num_envs, steps, dtype=torch.int64), band=3 * k - 1)
         sliding = model.units.from_unit(model.action_output(h))
     return {name: {"max_action_diff": float((x - exact)[:, k:].abs().max()),
@@ -178,7 +166,7 @@ def main() -> None:
     res = rollout(DTPolicy(model, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
     rate = sum(res.lengths) / res.total_seconds
     model_s = res.total_seconds - res.env_step_seconds  # the policy (model and buffers) and the loop
-    flops = act_flops(model.cfg)
+    flops = dt_forward_flops(model.cfg.embed_dim, model.cfg.n_layer, model.cfg.context_len, 1)  # one act()
     gemm = gemm_gflops()
     env_s_per_step = res.env_step_seconds / sum(res.lengths)
     # if every act() ran at the GEMM rate and nothing else cost time: the exact path's ceiling

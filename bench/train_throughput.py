@@ -16,7 +16,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import dataset_path, gemm_gflops, hf_decision_transformer, machine, median_rate, peak_rss_mb, write_json  # noqa: E402
+from common import dataset_path, dt_forward_flops, gemm_gflops, hf_decision_transformer, machine, median_rate, peak_rss_mb, write_json  # noqa: E402
 
 from seqrl.data.importers import load_source  # noqa: E402
 from seqrl.data.windows import FlatEpisodes, WindowSampler  # noqa: E402
@@ -25,16 +25,10 @@ from seqrl.training import make_spec, param_groups  # noqa: E402
 
 
 def flops_per_step(cfg: DTConfig, batch: int, pruned: bool = False) -> float:
-    """Matmul FLOPs of forward + backward (3x forward) for one DT step.
-
-    pruned: what seqrl executes, whose last block computes queries, attention output and MLP only at the
-    K state tokens (the ones the loss reads); the full count is the model's work, as HF computes it.
-    """
-    h, t = cfg.embed_dim, 3 * cfg.context_len
-    full = 2 * t * (3 * h * h + h * h + 8 * h * h) + 2 * 2 * t * t * h  # qkv, proj, mlp; scores and values
-    tq = cfg.context_len
-    last = 2 * t * 2 * h * h + 2 * tq * (h * h + h * h + 8 * h * h) + 2 * 2 * tq * t * h if pruned else full
-    return 3 * batch * ((cfg.n_layer - 1) * full + last)
+    """Matmul FLOPs of forward + backward (3x forward) for one DT step; pruned: what seqrl executes (the last
+    block at the K state tokens the loss reads), else the model's full work, as HF computes it."""
+    return 3 * batch * dt_forward_flops(cfg.embed_dim, cfg.n_layer, cfg.context_len,
+                                        cfg.context_len if pruned else None)
 
 
 def main() -> None:
