@@ -27,6 +27,10 @@ from common import RESULTS, ROOT, dataset_path, merge_rows  # noqa: E402
 HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps)
     "dt": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start"],  # DT's default windows
     "dt-end": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "end"],
+    # each token sees its last 20 steps (as in the paper's window) at every layer; 60-step windows hold the
+    # 3 layers' reach, 22 of them about the paper's 64 x 20 steps per batch; evaluation streams a KV cache
+    "dt-band": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start", "--attention-band", "20",
+                "--context-len", "60", "--batch-size", "22"],
     "rvs-r": ["--algo", "rvs-r"],
     "bc": ["--algo", "bc"],
     "bc10": ["--algo", "bc", "--top-percent", "10"],
@@ -110,7 +114,7 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     cells = [(d, h, s) for d in args.datasets for h in args.heads for s in args.seeds]
     with ThreadPoolExecutor(args.jobs) as pool:
-        steps = {"dt": args.steps_dt, "dt-end": args.steps_dt, "tt": args.steps_tt}
+        steps = {"dt": args.steps_dt, "dt-end": args.steps_dt, "dt-band": args.steps_dt, "tt": args.steps_tt}
         rows = list(pool.map(lambda c: run_one(c[0], c[1], c[2], steps.get(c[1], args.steps_mlp),
                                                args.episodes, args.target, work), cells))
     command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from seqrl.data.windows import FlatEpisodes, WindowSampler
+from seqrl.errors import SeqrlError
 from seqrl.hub import from_pretrained, save_pretrained
-from seqrl.models.dt import DecisionTransformer, DTPolicy
+from seqrl.models.dt import DecisionTransformer, DTConfig, DTPolicy
 from seqrl.training import make_spec
 from tests.conftest import TINY_DT, make_episode
 
@@ -135,3 +136,78 @@ def test_policy_matches_model_on_the_same_window(synthetic):
     actions[:, :-1] = policy.actions[0, :-1]  # the policy's own earlier actions
     ref = model.act(b.observations, actions, b.returns_to_go, b.timesteps, b.attention_mask)
     np.testing.assert_allclose(a, ref.numpy(), atol=1e-5)
+
+
+BANDED = DTConfig(embed_dim=16, n_layer=2, n_head=2, dropout=0.1, context_len=6, attention_band=3)
+
+
+def banded_model(data):
+    """A banded DT with weights large enough that attention is sharp (small init makes every window agree)."""
+    model = tiny_model(data, BANDED).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.normal_(0, 0.3)
+    return model
+
+
+def test_attention_band_needs_context_for_its_reach():
+    with pytest.raises(SeqrlError, match="attention-band"):
+        DTConfig(n_layer=3, context_len=20, attention_band=10)
+    assert DTConfig(n_layer=3, context_len=30, attention_band=10).attention_band == 10
+
+
+def test_banded_action_ignores_steps_beyond_its_reach(synthetic):
+    """Band N (3N-1 tokens) and L layers reach L*(3N-2) tokens back from s_t: N=3, L=2 reach 14 tokens,
+    down to a_{t-5}; a_{t-6} and everything before it cannot change a_t."""
+    model = banded_model(synthetic)
+    b = FlatEpisodes(synthetic).windows(torch.tensor([int(FlatEpisodes(synthetic).starts[3]) + 9]), 10)
+    base = model.act(b.observations, b.actions, b.returns_to_go, b.timesteps, b.attention_mask)
+    for step, changes in ((3, False), (4, True)):  # t = 9: a_3 is outside, a_4 inside
+        actions = b.actions.clone()
+        actions[:, step] = -actions[:, step]
+        moved = model.act(b.observations, actions, b.returns_to_go, b.timesteps, b.attention_mask)
+        assert (moved - base).abs().max().item() > 1e-4 if changes else torch.equal(moved, base)
+
+
+def test_banded_policy_streams_exactly_what_the_training_window_computes(synthetic):
+    """The key/value stream gives, at every step, model.act on the context_len-step window ending there
+    (left-padded at the episode start) - also for slots stepped in subsets and reset mid-way."""
+    model = banded_model(synthetic)
+    rng = np.random.default_rng(0)
+    steps = 20
+    obs = rng.normal(size=(steps, 3, 3)).astype(np.float32)
+    rewards = rng.normal(size=(steps, 3))
+    policy = DTPolicy(model, 3)
+    policy.reset(np.array([10.0, 20.0, 30.0]), np.arange(3))
+    history = {slot: [] for slot in range(3)}  # (obs, rtg, t, action) per step of the current episode
+    target = np.array([10.0, 20.0, 30.0])
+    worst, short = 0.0, 0.0
+    for t in range(steps):
+        slots = np.array([0, 1, 2]) if t % 4 else np.array([0, 2])  # slot 1 skips some steps
+        if t == 12:  # slot 2 starts a new episode
+            policy.reset(np.array([5.0]), np.array([2]))
+            history[2], target[2] = [], 5.0
+        last = np.array([rewards[t - 1, s] if history[s] else 0.0 for s in slots])
+        actions = policy.act(obs[t, slots], last, slots)
+        for j, s in enumerate(slots):
+            if history[s]:
+                target[s] -= last[j]
+            history[s].append((obs[t, s], target[s], len(history[s]), actions[j]))
+            steps_s = history[s][-BANDED.context_len:]
+            k, pad = len(steps_s), BANDED.context_len - len(steps_s)
+            o = torch.zeros(1, BANDED.context_len, 3)
+            a = torch.zeros(1, BANDED.context_len, 2)
+            r = torch.zeros(1, BANDED.context_len)
+            ts = torch.zeros(1, BANDED.context_len, dtype=torch.int64)
+            o[0, pad:] = torch.tensor(np.stack([x[0] for x in steps_s]))
+            a[0, pad:-1] = torch.tensor(np.stack([x[3] for x in steps_s]))[:-1]
+            r[0, pad:] = torch.tensor([x[1] for x in steps_s], dtype=torch.float32)
+            ts[0, pad:] = torch.tensor([x[2] for x in steps_s])
+            mask = (torch.arange(BANDED.context_len) >= pad).long()[None]
+            ref = model.act(o, a, r, ts, mask)
+            worst = max(worst, (ref[0] - torch.from_numpy(actions[j])).abs().max().item())
+            if k == BANDED.context_len:  # a window of only the band (3 steps) is a different computation
+                cut = model.act(o[:, -3:], a[:, -3:], r[:, -3:], ts[:, -3:], mask[:, -3:])
+                short = max(short, (cut[0] - torch.from_numpy(actions[j])).abs().max().item())
+    assert worst < 1e-5
+    assert short > 1e-3

@@ -75,23 +75,27 @@ def causal_mask(attention_mask: torch.Tensor, band: Optional[int] = None) -> tor
     return (causal & attention_mask.bool()[:, None, :] | (i[None, :] == i[:, None]))[:, None]
 
 
-def _block(block: nn.Module, x: torch.Tensor, allowed: torch.Tensor, queries: Optional[torch.Tensor],
-           training: bool) -> torch.Tensor:
-    """One GPT2Block's computation (pre-LN attention + MLP) with its own weights; outputs at `queries` only."""
-    attn, mlp = block.attn, block.mlp
-    b, n, h = x.shape
-    heads, hd = attn.num_heads, attn.head_dim
-    y = block.ln_1(x)
+def _qkv(attn: nn.Module, y: torch.Tensor, queries: Optional[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+    """Heads-shaped queries (at `queries` only, if given), keys and values of ln_1's output y [B, L, H]."""
+    b, n, h = y.shape
     weight, bias = attn.c_attn.weight, attn.c_attn.bias  # Conv1D: y @ weight + bias, weight [H, 3H]
     if queries is None:
         q, k, v = attn.c_attn(y).split(h, dim=2)
     else:  # keys/values for every token, queries (and all that follows) for the wanted ones
         k, v = torch.addmm(bias[h:], y.reshape(-1, h), weight[:, h:]).view(b, n, 2 * h).split(h, dim=2)
-        x = x[:, queries]
         q = torch.addmm(bias[:h], y[:, queries].reshape(-1, h), weight[:, :h]).view(b, -1, h)
-    nq = q.shape[1]
-    q = q.view(b, nq, heads, hd).transpose(1, 2)  # [B, heads, Lq, hd]
-    k, v = (t.view(b, n, heads, hd).transpose(1, 2) for t in (k, v))  # [B, heads, L, hd]
+    return tuple(t.reshape(b, t.shape[1], attn.num_heads, attn.head_dim).transpose(1, 2) for t in (q, k, v))
+
+
+def _attend(block: nn.Module, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+            allowed: torch.Tensor, training: bool) -> torch.Tensor:
+    """The rest of a GPT2Block after q/k/v: attention, projection, residual, MLP.
+
+    x: [B, Lq, H] residual stream at the queries; q: [B, heads, Lq, hd]; k, v: [B, heads, L, hd];
+    allowed: [B, 1, Lq, L] bool.  -> [B, Lq, H]
+    """
+    attn, mlp = block.attn, block.mlp
+    b, nq, h = x.shape
     p_attn = attn.attn_dropout.p if training else 0.0
     if p_attn > 0:  # CPU's fused attention has no dropout: the math, with the fast dropout above
         scores = (q @ k.transpose(-1, -2)) * attn.scaling
@@ -101,6 +105,13 @@ def _block(block: nn.Module, x: torch.Tensor, allowed: torch.Tensor, queries: Op
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, scale=attn.scaling)
     x = x + dropout(attn.c_proj(o.transpose(1, 2).reshape(b, nq, h)), attn.resid_dropout.p, training)
     return x + dropout(mlp.c_proj(mlp.act(mlp.c_fc(block.ln_2(x)))), mlp.dropout.p, training)
+
+
+def _block(block: nn.Module, x: torch.Tensor, allowed: torch.Tensor, queries: Optional[torch.Tensor],
+           training: bool) -> torch.Tensor:
+    """One GPT2Block's computation (pre-LN attention + MLP) with its own weights; outputs at `queries` only."""
+    q, k, v = _qkv(block.attn, block.ln_1(x), queries)
+    return _attend(block, x if queries is None else x[:, queries], q, k, v, allowed, training)
 
 
 def gpt2_forward(
@@ -121,6 +132,70 @@ def gpt2_forward(
         q = queries if i == last else None
         x = _block(block, x, allowed if q is None else allowed[:, :, q], q, gpt.training)
     return gpt.ln_f(x)
+
+
+class SlidingCache:
+    """Keys and values of every block for the latest `size` tokens of each batch row (a stream's memory).
+
+    For a model whose tokens see only a band of the latest tokens (causal_mask(band=...)): streaming
+    tokens through gpt2_stream() with a cache of band + n - 1 slots (n tokens per call) computes each
+    token once and gives what a banded forward over the whole history gives.
+    """
+
+    def __init__(self, gpt: GPT2Model, batch: int, size: int, device: torch.device | str = "cpu"):
+        heads, hd = gpt.config.n_head, gpt.config.n_embd // gpt.config.n_head
+        self.keys = [torch.zeros(batch, heads, size, hd, device=device) for _ in gpt.h]  # per block [B, heads, size, hd]
+        self.values = [torch.zeros(batch, heads, size, hd, device=device) for _ in gpt.h]
+        self.valid = torch.zeros(batch, size, dtype=torch.bool, device=device)  # [B, size]: slot holds a real token
+        self.size = size
+
+    @staticmethod
+    def store(buffer: torch.Tensor, pick: slice | torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+        """buffer with `pick` rows replaced by `new` (all rows: `new` itself, no copy)."""
+        if isinstance(pick, slice):
+            return new
+        buffer[pick] = new
+        return buffer
+
+    def clear(self, rows: torch.Tensor) -> None:
+        """Forget the history of `rows` ([M] int64), e.g. at an episode start."""
+        self.valid[rows] = False
+
+
+def gpt2_stream(
+    gpt: GPT2Model,
+    x: torch.Tensor,  # [M, n, H] the next n embedded tokens of each row, position embedding added
+    valid: torch.Tensor,  # [M, n] bool: real token (False: padding, never attended to by others)
+    cache: SlidingCache,  # keys/values of earlier tokens; updated in place
+    rows: torch.Tensor,  # [M] int64 cache rows of the M batch rows
+    band: int,  # each token sees the `band` latest tokens, itself included
+) -> torch.Tensor:
+    """Output (after ln_f) at the last of the n new tokens.  -> [M, H]   (eval mode: no dropout)
+
+    Every block appends the new tokens' keys/values to the cache, dropping the oldest n, and attends
+    over the cache; the last block computes only the last token. Exact: the same arithmetic as
+    gpt2_forward() with causal_mask(band=band) over the whole history, up to float summation order.
+    """
+    m, n, _ = x.shape
+    size = cache.size
+    if size < band + n - 1:
+        raise ValueError(f"cache of {size} slots is too small for band {band} with {n} tokens per call")
+    every = rows.numel() == cache.valid.shape[0] and bool((rows == torch.arange(m, device=rows.device)).all())
+    pick = slice(None) if every else rows
+    slot = torch.arange(size, device=x.device)
+    query = torch.arange(size - n, size, device=x.device)  # cache slots of the new tokens
+    kept = torch.cat([cache.valid[pick][:, n:], valid], dim=1)  # [M, size]
+    cache.valid = cache.store(cache.valid, pick, kept)
+    allowed = ((slot[None] <= query[:, None]) & (slot[None] > query[:, None] - band))[None] & kept[:, None]
+    allowed = (allowed | (slot[None] == query[:, None])[None])[:, None]  # [M, 1, n, size]; self always
+    last = len(gpt.h) - 1
+    for i, block in enumerate(gpt.h):
+        q, k, v = _qkv(block.attn, block.ln_1(x), None if i < last else query[-1:] - (size - n))
+        k = torch.cat([cache.keys[i][pick][:, :, n:], k], dim=2)
+        v = torch.cat([cache.values[i][pick][:, :, n:], v], dim=2)
+        cache.keys[i], cache.values[i] = cache.store(cache.keys[i], pick, k), cache.store(cache.values[i], pick, v)
+        x = _attend(block, x if i < last else x[:, -1:], q, k, v, allowed if i < last else allowed[:, :, -1:], False)
+    return gpt.ln_f(x[:, -1])
 
 
 def gpt2_init(module: nn.Module, std: float = 0.02) -> None:

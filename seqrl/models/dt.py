@@ -14,7 +14,8 @@ from seqrl.data.spec import DataSpec
 from seqrl.data.windows import Batch
 from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
-from seqrl.models.backbone import causal_mask, check_backbone, gpt2_backbone, gpt2_forward, gpt2_init
+from seqrl.models.backbone import (SlidingCache, causal_mask, check_backbone, gpt2_backbone, gpt2_forward, gpt2_init,
+                                   gpt2_stream)
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,8 @@ class DTConfig:
     """Returns-to-go are divided by this before embedding."""
     activation: str = "relu"
     """MLP activation inside the GPT-2 blocks."""
+    attention_band: int = 0
+    """0: every token sees the whole window (the DT paper). N > 0: every token sees only the 3N-1 latest tokens, itself included (at the first layer s_t sees exactly its last N steps); needs --context-len >= n_layer * N, so training windows hold a token's whole reach. Evaluation then streams each episode through a key/value cache, computing each token once, and gives exactly what the model computes at the end of a full training window."""
 
     def __post_init__(self) -> None:
         from transformers.activations import ACT2FN
@@ -44,6 +47,9 @@ class DTConfig:
             raise SeqrlError("--n-layer and --context-len must be >= 1")
         if self.return_scale <= 0:
             raise SeqrlError(f"--return-scale must be > 0; got {self.return_scale}")
+        if self.attention_band < 0 or self.attention_band * self.n_layer > self.context_len:
+            raise SeqrlError(f"--attention-band {self.attention_band} needs 0 <= band and --context-len >= "
+                             f"n_layer * band = {self.n_layer * max(self.attention_band, 0)}; got {self.context_len}")
         if self.activation not in ACT2FN:
             raise SeqrlError(f"--activation {self.activation!r} unknown; e.g. relu, gelu, gelu_new, silu")
 
@@ -84,6 +90,28 @@ class DecisionTransformer(nn.Module):
 
     # ---------------------------------------------------------------- model
 
+    @property
+    def band(self) -> Optional[int]:
+        """Tokens each token sees (attention_band's 3N - 1), or None: the whole window."""
+        return 3 * self.cfg.attention_band - 1 if self.cfg.attention_band else None
+
+    def tokens(
+        self,
+        observations: torch.Tensor,  # [B, K, obs_dim] raw
+        actions: torch.Tensor,  # [B, K, act_dim] raw (or [B, K] int64)
+        returns_to_go: torch.Tensor,  # [B, K] raw
+        timesteps: torch.Tensor,  # [B, K] int64
+    ) -> torch.Tensor:
+        """Embedded tokens R_1, s_1, a_1, R_2, ... with GPT-2's position bias.  -> [B, 3K, H]"""
+        b, k = timesteps.shape
+        s = (observations - self.state_mean) / self.state_std
+        r = (returns_to_go / self.cfg.return_scale).unsqueeze(-1)
+        a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.units.to_unit(actions))
+        time = self.embed_timestep(timesteps.clamp(0, self.spec.max_ep_len - 1))
+        tokens = torch.stack([self.embed_return(r) + time, self.embed_state(s) + time, a + time], dim=2)  # [B, K, 3, H]
+        # order lives in the mask and the timestep embedding: every token takes GPT-2's position 0 (a bias)
+        return self.embed_ln(tokens.reshape(b, 3 * k, -1)) + self.gpt.wpe.weight[0]
+
     def hidden_states(
         self,
         observations: torch.Tensor,  # [B, K, obs_dim] raw
@@ -96,17 +124,11 @@ class DecisionTransformer(nn.Module):
     ) -> torch.Tensor:
         """Output at each state token, the one that predicts a_t.  -> [B, K, H] (or [B, 1, H]: last_only)
 
-        band: each token sees at most this many tokens back (causal_mask); None, as trained, sees the window.
+        band: each token sees at most this many tokens back (causal_mask); default: the model's own (self.band).
         """
-        b, k = attention_mask.shape
-        s = (observations - self.state_mean) / self.state_std
-        r = (returns_to_go / self.cfg.return_scale).unsqueeze(-1)
-        a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.units.to_unit(actions))
-        time = self.embed_timestep(timesteps.clamp(0, self.spec.max_ep_len - 1))
-        tokens = torch.stack([self.embed_return(r) + time, self.embed_state(s) + time, a + time], dim=2)  # [B, K, 3, H]
-        # order lives in the mask and the timestep embedding: every token takes GPT-2's position 0 (a bias)
-        tokens = self.embed_ln(tokens.reshape(b, 3 * k, -1)) + self.gpt.wpe.weight[0]  # [B, 3K, H]
-        allowed = causal_mask(attention_mask.repeat_interleave(3, dim=1), band)  # [B, 1, 3K, 3K]
+        k = attention_mask.shape[1]
+        tokens = self.tokens(observations, actions, returns_to_go, timesteps)  # [B, 3K, H]
+        allowed = causal_mask(attention_mask.repeat_interleave(3, dim=1), self.band if band is None else band)
         states = torch.arange(3 * k - 2 if last_only else 1, 3 * k, 3, device=tokens.device)  # s_t tokens
         return gpt2_forward(self.gpt, tokens, allowed, queries=states)
 
@@ -140,18 +162,44 @@ class DecisionTransformer(nn.Module):
                                                     attention_mask, last_only=True)[:, -1])
         return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
 
+    @torch.no_grad()
+    def act_streaming(
+        self,
+        cache: SlidingCache,  # from new_cache(); updated in place
+        rows: torch.Tensor,  # [M] int64 cache rows
+        observations: torch.Tensor,  # [M, 2, obs_dim]: the previous step and this one
+        actions: torch.Tensor,  # [M, 2, act_dim] (or [M, 2]): the previous step's action (slot 1 unused)
+        returns_to_go: torch.Tensor,  # [M, 2]
+        timesteps: torch.Tensor,  # [M, 2]
+        attention_mask: torch.Tensor,  # [M, 2]: 0 for the previous step at an episode's first step
+    ) -> torch.Tensor:
+        """act() for a banded model, streamed: feeds a_{t-1}, R_t, s_t through the cache.  -> [M, act_dim] or [M]"""
+        new = self.tokens(observations, actions, returns_to_go, timesteps)[:, 2:5]  # [M, 3, H]: a_{t-1}, R_t, s_t
+        valid = attention_mask.bool()[:, [0, 1, 1]]
+        out = self.action_output(gpt2_stream(self.gpt, new, valid, cache, rows, self.band))
+        return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
+
+    def new_cache(self, batch: int) -> SlidingCache:
+        """Key/value memory for streaming `batch` episodes through a banded model (act_streaming)."""
+        if self.band is None:
+            raise SeqrlError("streaming needs a model trained with --attention-band")
+        return SlidingCache(self.gpt, batch, self.band + 2, self.state_mean.device)
+
 
 class DTPolicy:
     """Batched DT rollout state: the last K steps of each env slot, kept as shifting tensors.
 
-    Every act() recomputes the K-step window (exactly the computation the model was trained on).
+    Every act() recomputes the K-step window (exactly the computation the model was trained on); a
+    model trained with an attention band instead streams its tokens through a key/value cache (as
+    exact, and each token computed once), keeping only the previous step here.
     The target starts at the commanded return and drops by each reward received.
     """
 
     def __init__(self, model: DecisionTransformer, num_envs: int):
         self.model = model.eval()
         self.n = num_envs
-        spec, k = model.spec, model.cfg.context_len
+        self.cache = model.new_cache(num_envs) if model.band is not None else None
+        spec, k = model.spec, (model.cfg.context_len if self.cache is None else 2)
         self.obs = torch.zeros(num_envs, k, spec.obs_dim)
         self.actions = torch.zeros((num_envs, k), dtype=torch.int64) if spec.discrete else torch.zeros(
             num_envs, k, spec.act_dim)
@@ -167,6 +215,8 @@ class DTPolicy:
         for buf in (self.obs, self.actions, self.rtg, self.timesteps, self.mask):
             buf[slots] = 0
         self.t[slots.numpy()] = 0
+        if self.cache is not None:
+            self.cache.clear(slots.to(self.cache.valid.device))
         self.target[slots] = torch.as_tensor(targets, dtype=torch.float64)
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
@@ -184,8 +234,11 @@ class DTPolicy:
         self.timesteps[s, -1] = torch.as_tensor(self.t[slots])
         self.mask[s, -1] = 1
         dev = self.model.state_mean.device  # buffers live on the CPU; the model may not
-        action = self.model.act(*(b[s].to(dev) for b in (self.obs, self.actions, self.rtg, self.timesteps,
-                                                            self.mask))).cpu()
+        window = [b[s].to(dev) for b in (self.obs, self.actions, self.rtg, self.timesteps, self.mask)]
+        if self.cache is None:
+            action = self.model.act(*window).cpu()
+        else:
+            action = self.model.act_streaming(self.cache, s.to(dev), *window).cpu()
         self.actions[s, -1] = action.to(self.actions.dtype)
         self.t[slots] += 1
         return action.numpy()
