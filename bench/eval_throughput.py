@@ -2,8 +2,11 @@
 
 The peer loop runs one env, re-feeds the last K steps to transformers.DecisionTransformerModel at every
 step under torch.no_grad (no cache). seqrl steps --num-envs envs together with one batched forward per
-step, recomputing the exact K-step window (no approximate cache). Same architecture and size for both;
-weights are random unless --model gives a trained seqrl DT (its weights are then copied into the peer).
+step, two ways, both exact: (1) a paper DT, recomputing its K-step window (its weights, from --model, are
+also copied into the peer); (2) a DT trained with --attention-band (--banded-model), streamed through a
+sliding key/value cache that computes each token once. Same architecture and size throughout (random
+weights where no model is given); the stream's actions are checked against recomputing its training
+window at every step.
 
     python bench/eval_throughput.py [--quick] [--num-envs 16] [--threads 1] [--json FILE]
 """
@@ -135,9 +138,45 @@ def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int,
             for name, x in (("bf16_recompute", bf16), ("sliding_kv_cache", sliding))}
 
 
+def stream_exactness(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> dict:
+    """Max |streamed action - model.act on the context_len-step training window ending at that step|.
+
+    Rolls num_envs envs `steps` steps with the streaming policy (envs that fall keep stepping), then
+    recomputes every action from its window, left-padded at the episode start. Raw action units.
+    """
+    envs = [gym.make(env_id) for _ in range(num_envs)]
+    policy = DTPolicy(model, num_envs)
+    obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
+    policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
+    reward, slots, k = np.zeros(num_envs), np.arange(num_envs), model.cfg.context_len
+    o, a, r = [], [], []
+    for _ in range(steps):
+        action = policy.act(obs, reward, slots)
+        o.append(torch.as_tensor(obs, dtype=torch.float32))
+        r.append(policy.rtg[:, -1].clone())
+        a.append(torch.as_tensor(action, dtype=torch.float32))
+        out = [e.step(x) for e, x in zip(envs, action)]
+        obs, reward = np.stack([x[0] for x in out]), np.array([x[1] for x in out])
+    streamed = torch.stack(a, 1)  # [E, T, act_dim]
+    pad = lambda x: torch.cat([torch.zeros(num_envs, k - 1, *x.shape[2:], dtype=x.dtype), x], 1)  # noqa: E731
+    o, a, r = pad(torch.stack(o, 1)), pad(streamed), pad(torch.stack(r, 1))
+    ts = pad(torch.arange(steps).expand(num_envs, steps))
+    mask = pad(torch.ones(num_envs, steps, dtype=torch.int64))
+    worst = 0.0
+    for t in range(steps):  # the window ending at step t: padded rows t .. t+k-1
+        w = slice(t, t + k)
+        actions = a[:, w].clone()
+        actions[:, -1] = 0  # act() saw an empty action slot
+        ref = model.act(o[:, w], actions, r[:, w], ts[:, w], mask[:, w])
+        worst = max(worst, float((ref - streamed[:, t]).abs().max()))
+    return {"max_action_diff": worst, "envs": num_envs, "steps": steps}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a trained seqrl DT on Hopper-v5 (default: random weights)")
+    ap.add_argument("--banded-model", default=None,
+                    help="a trained seqrl DT with --attention-band on Hopper-v5 (default: random weights, band 20)")
     ap.add_argument("--episodes", type=int, default=32)
     ap.add_argument("--num-envs", type=int, default=16)
     ap.add_argument("--threads", type=int, default=1)
@@ -156,6 +195,11 @@ def main() -> None:
                         state_mean=[0.0] * 11, state_std=[1.0] * 11, max_ep_len=1000, env_id=env_id)
         model = DecisionTransformer(DTConfig(), spec).eval()
     spec = model.spec
+    if args.banded_model:
+        banded = from_pretrained(args.banded_model)
+    else:
+        torch.manual_seed(0)
+        banded = DecisionTransformer(DTConfig(attention_band=20, context_len=60), spec).eval()
     hf = hf_decision_transformer(spec.obs_dim, spec.act_dim, spec.max_ep_len).eval()
     copy_weights(model, hf)
     mean, std = (torch.tensor(x, dtype=torch.float32) for x in (spec.state_mean, spec.state_std))
@@ -164,6 +208,8 @@ def main() -> None:
     hf_rate, hf_env_share, hf_steps, _ = hf_blog_loop(hf, env_id, max(2, episodes // 4), target, mean, std,
                                                    model.cfg.return_scale, model.cfg.context_len, seed=0)
     res = rollout(DTPolicy(model, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
+    stream = rollout(DTPolicy(banded, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
+    stream_rate = sum(stream.lengths) / stream.total_seconds
     rate = sum(res.lengths) / res.total_seconds
     model_s = res.total_seconds - res.env_step_seconds  # the policy (model and buffers) and the loop
     flops = dt_forward_flops(model.cfg.embed_dim, model.cfg.n_layer, model.cfg.context_len, 1)  # one act()
@@ -178,9 +224,18 @@ def main() -> None:
                   "env_steps": int(sum(res.lengths)), "mean_return": float(np.mean(res.returns)),
                   "model_mflop_per_env_step": flops / 1e6,
                   "model_gflops": flops * sum(res.lengths) / model_s / 1e9},
+        "seqrl_streamed": {"model": args.banded_model or "random weights", "attention_band":
+                           banded.cfg.attention_band, "context_len": banded.cfg.context_len,
+                           "env_steps_per_s": stream_rate,
+                           "env_step_share": stream.env_step_seconds / stream.total_seconds,
+                           "env_steps": int(sum(stream.lengths)), "mean_return": float(np.mean(stream.returns)),
+                           "speedup_vs_hf_loop": stream_rate / hf_rate,
+                           "exactness": stream_exactness(banded, env_id, 4 if args.quick else 8,
+                                                         100 if args.quick else 300)},
         "gemm_256_gflops": gemm, "exact_ceiling_env_steps_per_s": ceiling,
         "exact_ceiling_speedup": ceiling / hf_rate,
-        "speedup_vs_hf_loop": rate / hf_rate,
+        "recompute_speedup_vs_hf_loop": rate / hf_rate,
+        "speedup_vs_hf_loop": max(rate, stream_rate) / hf_rate,  # the faster exact path
         "fast_path_candidates": fast_path_candidates(model, env_id, 4 if args.quick else 8, 100 if args.quick else 300),
         "peak_rss_mb": peak_rss_mb(),
     }
@@ -188,7 +243,13 @@ def main() -> None:
     print(f"{'HF blog (1 env, no cache)':<28} {hf_rate:>12.0f} {100 * hf_env_share:>16.0f}%")
     print(f"{f'seqrl ({args.num_envs} envs, batched)':<28} {rate:>12.0f} "
           f"{100 * result['seqrl']['env_step_share']:>16.0f}%")
-    print(f"speedup: {result['speedup_vs_hf_loop']:.1f}x   peak RSS {result['peak_rss_mb']:.0f} MB")
+    st = result["seqrl_streamed"]
+    print(f"{f'seqrl ({args.num_envs} envs, banded, KV stream)':<28} {stream_rate:>12.0f} "
+          f"{100 * st['env_step_share']:>16.0f}%")
+    print(f"speedup: recompute {result['recompute_speedup_vs_hf_loop']:.1f}x, stream {st['speedup_vs_hf_loop']:.1f}x"
+          f"   peak RSS {result['peak_rss_mb']:.0f} MB")
+    print(f"stream vs recomputing its {st['context_len']}-step training window: actions differ by up to "
+          f"{st['exactness']['max_action_diff']:.1e} ({st['exactness']['envs']} envs x {st['exactness']['steps']} steps)")
     print(f"exact recompute: {flops / 1e6:.0f} MFLOP per env step at {result['seqrl']['model_gflops']:.0f} GFLOP/s "
           f"(256x256 GEMM: {gemm:.0f}); at GEMM rate with nothing else: {ceiling:.0f} env steps/s = "
           f"{result['exact_ceiling_speedup']:.1f}x")

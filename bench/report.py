@@ -32,6 +32,7 @@ HEAD_LABELS = {
     "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
     "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; earlier forward)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
     "bc10": "seqrl 10%BC",
+    "dt-band": "seqrl DT, `--attention-band 20 --context-len 60 --batch-size 22` (evaluated by KV stream)",
 }
 
 
@@ -132,8 +133,19 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                 f"| HF blog loop (1 env, K-step window re-fed, no cache) | {ev['hf_loop']['env_steps_per_s']:.0f} | "
                 f"{100 * ev['hf_loop']['env_step_share']:.0f}% |",
                 f"| seqrl evaluator ({ev['num_envs']} envs, one batched exact forward) | "
-                f"{ev['seqrl']['env_steps_per_s']:.0f} | {100 * ev['seqrl']['env_step_share']:.0f}% |", "",
-                f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
+                f"{ev['seqrl']['env_steps_per_s']:.0f} | {100 * ev['seqrl']['env_step_share']:.0f}% |"]
+        st = ev.get("seqrl_streamed")
+        if st:
+            out += [f"| seqrl evaluator ({ev['num_envs']} envs), DT trained with `--attention-band "
+                    f"{st['attention_band']}`, key/value stream | {st['env_steps_per_s']:.0f} | "
+                    f"{100 * st['env_step_share']:.0f}% |", "",
+                    f"Speedup over the HF loop: {ev['recompute_speedup_vs_hf_loop']:.1f}x recomputing the window, "
+                    f"{st['speedup_vs_hf_loop']:.1f}x streaming a banded model ({st['model']}). The stream is exact: "
+                    f"over {st['exactness']['envs']} envs x {st['exactness']['steps']} steps its actions differ from "
+                    f"recomputing the model's {st['context_len']}-step training window by at most "
+                    f"{st['exactness']['max_action_diff']:.1e}."]
+        else:
+            out += ["", f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
         if "exact_ceiling_speedup" in ev:
             sq = ev["seqrl"]
             out += ["", f"The exact window costs {sq['model_mflop_per_env_step']:.0f} MFLOP per env step, run at "
@@ -142,8 +154,9 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                     f" env steps/s, {ev['exact_ceiling_speedup']:.1f}x the HF loop."]
         cand = ev.get("fast_path_candidates")
         if cand:
-            out += ["", "Why the evaluator recomputes each window rather than take a shortcut: on the same "
-                    "histories, from step K on, the shortcuts move the actions off the exact model by",
+            out += ["", "Why a paper DT (no band) is evaluated by recomputing each window rather than by a "
+                    "shortcut: on the same histories, from step K on, the shortcuts move the actions off the "
+                    "exact model by",
                     "", "| shortcut | max abs action difference | median per step |", "|---|---|---|"]
             out += [f"| {name.replace('_', ' ')} | {d['max_action_diff']:.1e} | {d['median_action_diff']:.1e} |"
                     for name, d in cand.items()]

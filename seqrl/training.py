@@ -30,7 +30,7 @@ from seqrl.data.targets import top_percent_episodes
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.heads import get_head
-from seqrl.hub import save_pretrained
+from seqrl.hub import save_pretrained, write_model_files
 
 CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
@@ -292,9 +292,8 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
     accelerator.wait_for_everyone()
     save_file(_rng_state(sampler), str(tmp / f"rng-{accelerator.process_index}.safetensors"))
     if accelerator.is_main_process:
-        unwrapped = accelerator.unwrap_model(model)
-        save_file({k: v.detach().cpu().contiguous() for k, v in unwrapped.state_dict().items()},
-                  str(tmp / "model.safetensors"))
+        # config.json + model.safetensors: a checkpoint is also a model directory (`seqrl eval OUT/checkpoints/step-N`)
+        write_model_files(accelerator.unwrap_model(model), tmp, {**training_dict, "trained_steps": step})
         torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
         state = {"step": step, "scheduler": scheduler.state_dict(), "training": training_dict,
                  "model": model_dict, "num_processes": accelerator.num_processes}

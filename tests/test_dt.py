@@ -183,7 +183,7 @@ def test_banded_policy_streams_exactly_what_the_training_window_computes(synthet
     target = np.array([10.0, 20.0, 30.0])
     worst, short = 0.0, 0.0
     for t in range(steps):
-        slots = np.array([0, 1, 2]) if t % 4 else np.array([0, 2])  # slot 1 skips some steps
+        slots = np.array([0, 1, 2]) if t % 4 or t < 4 else np.array([0, 2])  # slot 1 skips some steps
         if t == 12:  # slot 2 starts a new episode
             policy.reset(np.array([5.0]), np.array([2]))
             history[2], target[2] = [], 5.0

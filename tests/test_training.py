@@ -9,6 +9,7 @@ from safetensors.torch import load_file
 from seqrl.config import TrainConfig
 from seqrl.data.windows import WindowSampler
 from seqrl.errors import SeqrlError
+from seqrl.hub import from_pretrained
 from seqrl.training import checkpoints, fit, lr_factor
 from tests.conftest import TINY_DT
 
@@ -56,11 +57,15 @@ def test_checkpoint_contents_are_pickle_free_and_in_place(synthetic, tmp_path):
     fit(cfg(out, keep_checkpoints=1), TINY_DT, synthetic)
     assert [p.name for p in checkpoints(out)] == ["step-6"]
     files = sorted(p.name for p in (out / "checkpoints" / "step-6").iterdir())
-    assert files == ["model.safetensors", "optimizer.pt", "rng-0.safetensors", "state.json"]
+    assert files == ["config.json", "model.safetensors", "optimizer.pt", "rng-0.safetensors", "state.json"]
     torch.load(out / "checkpoints" / "step-6" / "optimizer.pt", weights_only=True)  # loads without unpickling code
     config = json.loads((out / "config.json").read_text())
     assert config["algo"] == "dt" and config["training"]["steps"] == 6 and config["training"]["trained_steps"] == 6
     assert config["data"]["obs_dim"] == 3 and len(config["data"]["state_mean"]) == 3
+    checkpoint = out / "checkpoints" / "step-6"  # also a model directory: `seqrl eval` takes it
+    assert json.loads((checkpoint / "config.json").read_text())["training"]["trained_steps"] == 6
+    final = from_pretrained(str(checkpoint)).state_dict()
+    assert final.keys() == weights(out).keys() and all(torch.equal(v, weights(out)[k]) for k, v in final.items())
 
 
 def test_incomplete_checkpoint_is_ignored(synthetic, tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Optional
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -135,31 +136,25 @@ def gpt2_forward(
 
 
 class SlidingCache:
-    """Keys and values of every block for the latest `size` tokens of each batch row (a stream's memory).
+    """Keys and values of every block for the latest tokens of each batch row: a stream's memory.
 
-    For a model whose tokens see only a band of the latest tokens (causal_mask(band=...)): streaming
-    tokens through gpt2_stream() with a cache of band + n - 1 slots (n tokens per call) computes each
-    token once and gives what a banded forward over the whole history gives.
+    For a model whose tokens see only the `band` latest tokens (causal_mask(band=...)), fed `n` tokens
+    per gpt2_stream() call. A ring of slots per row (a multiple of n, at least band + n - 1): each call
+    writes its n tokens over the oldest ones in place, so nothing is shifted or copied.
     """
 
-    def __init__(self, gpt: GPT2Model, batch: int, size: int, device: torch.device | str = "cpu"):
+    def __init__(self, gpt: GPT2Model, batch: int, band: int, n: int, device: torch.device | str = "cpu"):
         heads, hd = gpt.config.n_head, gpt.config.n_embd // gpt.config.n_head
-        self.keys = [torch.zeros(batch, heads, size, hd, device=device) for _ in gpt.h]  # per block [B, heads, size, hd]
-        self.values = [torch.zeros(batch, heads, size, hd, device=device) for _ in gpt.h]
-        self.valid = torch.zeros(batch, size, dtype=torch.bool, device=device)  # [B, size]: slot holds a real token
-        self.size = size
+        self.band, self.n = band, n
+        self.size = -(-(band + n - 1) // n) * n
+        self.keys = [torch.zeros(batch, heads, self.size, hd, device=device) for _ in gpt.h]  # [B, heads, size, hd]
+        self.values = [torch.zeros(batch, heads, self.size, hd, device=device) for _ in gpt.h]
+        self.valid = torch.zeros(batch, self.size, dtype=torch.bool, device=device)  # [B, size]: a real token
+        self.next = np.zeros(batch, dtype=np.int64)  # [B] slot of each row's next write
 
-    @staticmethod
-    def store(buffer: torch.Tensor, pick: slice | torch.Tensor, new: torch.Tensor) -> torch.Tensor:
-        """buffer with `pick` rows replaced by `new` (all rows: `new` itself, no copy)."""
-        if isinstance(pick, slice):
-            return new
-        buffer[pick] = new
-        return buffer
-
-    def clear(self, rows: torch.Tensor) -> None:
+    def clear(self, rows: np.ndarray) -> None:
         """Forget the history of `rows` ([M] int64), e.g. at an episode start."""
-        self.valid[rows] = False
+        self.valid[torch.as_tensor(rows, device=self.valid.device)] = False
 
 
 def gpt2_stream(
@@ -167,34 +162,48 @@ def gpt2_stream(
     x: torch.Tensor,  # [M, n, H] the next n embedded tokens of each row, position embedding added
     valid: torch.Tensor,  # [M, n] bool: real token (False: padding, never attended to by others)
     cache: SlidingCache,  # keys/values of earlier tokens; updated in place
-    rows: torch.Tensor,  # [M] int64 cache rows of the M batch rows
-    band: int,  # each token sees the `band` latest tokens, itself included
+    rows: Optional[np.ndarray] = None,  # [M] int64 cache rows of the M batch rows (None: all, in order)
 ) -> torch.Tensor:
     """Output (after ln_f) at the last of the n new tokens.  -> [M, H]   (eval mode: no dropout)
 
-    Every block appends the new tokens' keys/values to the cache, dropping the oldest n, and attends
-    over the cache; the last block computes only the last token. Exact: the same arithmetic as
-    gpt2_forward() with causal_mask(band=band) over the whole history, up to float summation order.
+    Every block writes the new tokens' keys/values over the row's oldest slots and attends over the
+    ring, each token to the cache.band latest tokens (itself included); the last block computes only
+    the last token. Exact: the arithmetic of gpt2_forward() with causal_mask(band=cache.band) over
+    the whole history, up to float summation order.
     """
     m, n, _ = x.shape
-    size = cache.size
-    if size < band + n - 1:
-        raise ValueError(f"cache of {size} slots is too small for band {band} with {n} tokens per call")
-    every = rows.numel() == cache.valid.shape[0] and bool((rows == torch.arange(m, device=rows.device)).all())
-    pick = slice(None) if every else rows
-    slot = torch.arange(size, device=x.device)
-    query = torch.arange(size - n, size, device=x.device)  # cache slots of the new tokens
-    kept = torch.cat([cache.valid[pick][:, n:], valid], dim=1)  # [M, size]
-    cache.valid = cache.store(cache.valid, pick, kept)
-    allowed = ((slot[None] <= query[:, None]) & (slot[None] > query[:, None] - band))[None] & kept[:, None]
-    allowed = (allowed | (slot[None] == query[:, None])[None])[:, None]  # [M, 1, n, size]; self always
+    if n != cache.n:
+        raise ValueError(f"this cache takes {cache.n} tokens per call; got {n}")
+    size, dev = cache.size, x.device
+    start = cache.next if rows is None else cache.next[rows]  # [M]
+    p0 = int(start[0])
+    contiguous = rows is None and bool((start == p0).all())  # the common case: all rows write the same slots
+    if contiguous:
+        cache.valid[:, p0:p0 + n] = valid
+        kept = cache.valid
+        write = torch.arange(p0, p0 + n, device=dev)[None]  # [1, n]
+    else:
+        rows_t = torch.as_tensor(np.arange(m) if rows is None else rows, device=dev)[:, None]  # [M, 1]
+        write = torch.as_tensor(start, device=dev)[:, None] + torch.arange(n, device=dev)  # [M, n]
+        cache.valid[rows_t, write] = valid
+        kept = cache.valid[rows_t[:, 0]]
+    age = (write[:, :, None] - torch.arange(size, device=dev)) % size  # [M or 1, n, size]: 0 = the query itself
+    allowed = ((age < cache.band) & kept[:, None] | (age == 0))[:, None]  # [M, 1, n, size]
     last = len(gpt.h) - 1
     for i, block in enumerate(gpt.h):
-        q, k, v = _qkv(block.attn, block.ln_1(x), None if i < last else query[-1:] - (size - n))
-        k = torch.cat([cache.keys[i][pick][:, :, n:], k], dim=2)
-        v = torch.cat([cache.values[i][pick][:, :, n:], v], dim=2)
-        cache.keys[i], cache.values[i] = cache.store(cache.keys[i], pick, k), cache.store(cache.values[i], pick, v)
-        x = _attend(block, x if i < last else x[:, -1:], q, k, v, allowed if i < last else allowed[:, :, -1:], False)
+        q, k, v = _qkv(block.attn, block.ln_1(x), None if i < last else torch.tensor([n - 1], device=dev))
+        keys, values = cache.keys[i], cache.values[i]
+        if contiguous:
+            keys[:, :, p0:p0 + n], values[:, :, p0:p0 + n] = k, v
+        else:
+            keys[rows_t, :, write], values[rows_t, :, write] = k.transpose(1, 2), v.transpose(1, 2)
+            keys, values = keys[rows_t[:, 0]], values[rows_t[:, 0]]
+        x = _attend(block, x if i < last else x[:, -1:], q, keys, values,
+                    allowed if i < last else allowed[:, :, -1:], False)
+    if rows is None:
+        cache.next[:] = (start + n) % size
+    else:
+        cache.next[rows] = (start + n) % size
     return gpt.ln_f(x[:, -1])
 
 

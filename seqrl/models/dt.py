@@ -166,7 +166,7 @@ class DecisionTransformer(nn.Module):
     def act_streaming(
         self,
         cache: SlidingCache,  # from new_cache(); updated in place
-        rows: torch.Tensor,  # [M] int64 cache rows
+        rows: Optional[np.ndarray],  # [M] int64 cache rows (None: all, in order)
         observations: torch.Tensor,  # [M, 2, obs_dim]: the previous step and this one
         actions: torch.Tensor,  # [M, 2, act_dim] (or [M, 2]): the previous step's action (slot 1 unused)
         returns_to_go: torch.Tensor,  # [M, 2]
@@ -176,14 +176,14 @@ class DecisionTransformer(nn.Module):
         """act() for a banded model, streamed: feeds a_{t-1}, R_t, s_t through the cache.  -> [M, act_dim] or [M]"""
         new = self.tokens(observations, actions, returns_to_go, timesteps)[:, 2:5]  # [M, 3, H]: a_{t-1}, R_t, s_t
         valid = attention_mask.bool()[:, [0, 1, 1]]
-        out = self.action_output(gpt2_stream(self.gpt, new, valid, cache, rows, self.band))
+        out = self.action_output(gpt2_stream(self.gpt, new, valid, cache, rows))
         return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
 
     def new_cache(self, batch: int) -> SlidingCache:
         """Key/value memory for streaming `batch` episodes through a banded model (act_streaming)."""
         if self.band is None:
             raise SeqrlError("streaming needs a model trained with --attention-band")
-        return SlidingCache(self.gpt, batch, self.band + 2, self.state_mean.device)
+        return SlidingCache(self.gpt, batch, self.band, 3, self.state_mean.device)
 
 
 class DTPolicy:
@@ -216,16 +216,18 @@ class DTPolicy:
             buf[slots] = 0
         self.t[slots.numpy()] = 0
         if self.cache is not None:
-            self.cache.clear(slots.to(self.cache.valid.device))
+            self.cache.clear(slots.numpy())
         self.target[slots] = torch.as_tensor(targets, dtype=torch.float64)
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
         """obs: [M, obs_dim] current observations of `slots`; last_reward: [M] reward of the previous step.
         DT is return-conditioned: an env's goal is ignored."""
-        s = torch.as_tensor(slots)
+        every = len(slots) == self.n and bool((slots == np.arange(self.n)).all())
+        s = slice(None) if every else torch.as_tensor(slots)  # all slots: views, no gathers
         first = torch.as_tensor(self.t[slots] == 0)
-        self.target[s] = torch.where(first, self.target[s], self.target[s] - torch.as_tensor(last_reward, dtype=torch.float64))
+        reward = torch.as_tensor(last_reward, dtype=torch.float64)
+        self.target[s] = torch.where(first, self.target[s], self.target[s] - reward)
         for buf in (self.obs, self.actions, self.rtg, self.timesteps, self.mask):
             buf[s] = torch.roll(buf[s], -1, dims=1)
         self.obs[s, -1] = torch.as_tensor(obs, dtype=torch.float32)
@@ -238,7 +240,7 @@ class DTPolicy:
         if self.cache is None:
             action = self.model.act(*window).cpu()
         else:
-            action = self.model.act_streaming(self.cache, s.to(dev), *window).cpu()
+            action = self.model.act_streaming(self.cache, None if every else slots, *window).cpu()
         self.actions[s, -1] = action.to(self.actions.dtype)
         self.t[slots] += 1
         return action.numpy()
