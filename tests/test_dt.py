@@ -8,7 +8,8 @@ from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.hub import from_pretrained, save_pretrained
 from seqrl.models.dt import DecisionTransformer, DTConfig, DTPolicy
-from seqrl.training import make_spec
+from seqrl.config import TrainConfig
+from seqrl.training import fit, make_spec
 from tests.conftest import TINY_DT, make_episode
 
 
@@ -169,10 +170,18 @@ def test_banded_action_ignores_steps_beyond_its_reach(synthetic):
         assert (moved - base).abs().max().item() > 1e-4 if changes else torch.equal(moved, base)
 
 
-def test_banded_policy_streams_exactly_what_the_training_window_computes(synthetic):
+@pytest.mark.parametrize("weights", ["sharp", "trained"])
+def test_banded_policy_streams_exactly_what_the_training_window_computes(synthetic, tmp_path, weights):
     """The key/value stream gives, at every step, model.act on the context_len-step window ending there
-    (left-padded at the episode start) - also for slots stepped in subsets and reset mid-way."""
-    model = banded_model(synthetic)
+    (left-padded at the episode start) - also for slots stepped in subsets and reset mid-way. On sharp
+    random weights and on a model trained by fit()."""
+    if weights == "sharp":
+        model = banded_model(synthetic)
+    else:
+        torch.manual_seed(0)
+        out = fit(TrainConfig(dataset="synthetic", out=str(tmp_path / "run"), steps=40, batch_size=8, warmup_steps=1,
+                              lr=3e-3, checkpoint_every=40, log_every=40), BANDED, synthetic)
+        model = from_pretrained(str(out))
     rng = np.random.default_rng(0)
     steps = 20
     obs = rng.normal(size=(steps, 3, 3)).astype(np.float32)
@@ -210,4 +219,5 @@ def test_banded_policy_streams_exactly_what_the_training_window_computes(synthet
                 cut = model.act(o[:, -3:], a[:, -3:], r[:, -3:], ts[:, -3:], mask[:, -3:])
                 short = max(short, (cut[0] - torch.from_numpy(actions[j])).abs().max().item())
     assert worst < 1e-5
-    assert short > 1e-3
+    if weights == "sharp":  # the check can tell a wrong reach apart
+        assert short > 1e-3
