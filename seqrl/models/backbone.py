@@ -140,7 +140,8 @@ class SlidingCache:
 
     For a model whose tokens see only the `band` latest tokens (causal_mask(band=...)), fed `n` tokens
     per gpt2_stream() call. A ring of slots per row (a multiple of n, at least band + n - 1): each call
-    writes its n tokens over the oldest ones in place, so nothing is shifted or copied.
+    writes its n tokens over the oldest ones in place, so nothing is shifted. A cleared row restarts at
+    the slot the other rows write next, so rows that step together keep writing the same slots.
     """
 
     def __init__(self, gpt: GPT2Model, batch: int, band: int, n: int, device: torch.device | str = "cpu"):
@@ -151,10 +152,12 @@ class SlidingCache:
         self.values = [torch.zeros(batch, heads, self.size, hd, device=device) for _ in gpt.h]
         self.valid = torch.zeros(batch, self.size, dtype=torch.bool, device=device)  # [B, size]: a real token
         self.next = np.zeros(batch, dtype=np.int64)  # [B] slot of each row's next write
+        self.clock = 0  # the slot the rows of the latest call write next
 
     def clear(self, rows: np.ndarray) -> None:
         """Forget the history of `rows` ([M] int64), e.g. at an episode start."""
         self.valid[torch.as_tensor(rows, device=self.valid.device)] = False
+        self.next[rows] = self.clock
 
 
 def gpt2_stream(
@@ -177,33 +180,33 @@ def gpt2_stream(
     size, dev = cache.size, x.device
     start = cache.next if rows is None else cache.next[rows]  # [M]
     p0 = int(start[0])
-    contiguous = rows is None and bool((start == p0).all())  # the common case: all rows write the same slots
-    if contiguous:
-        cache.valid[:, p0:p0 + n] = valid
-        kept = cache.valid
+    aligned = bool((start == p0).all())  # the common case: the rows write the same slots
+    pick = slice(None) if rows is None else torch.as_tensor(rows, device=dev)  # rows of the cache
+    if aligned:
         write = torch.arange(p0, p0 + n, device=dev)[None]  # [1, n]
+        at = slice(p0, p0 + n)
+        cache.valid[pick, at] = valid
     else:
-        rows_t = torch.as_tensor(np.arange(m) if rows is None else rows, device=dev)[:, None]  # [M, 1]
         write = torch.as_tensor(start, device=dev)[:, None] + torch.arange(n, device=dev)  # [M, n]
-        cache.valid[rows_t, write] = valid
-        kept = cache.valid[rows_t[:, 0]]
+        at = write
+        pick = torch.arange(m, device=dev) if rows is None else pick
+        cache.valid[pick[:, None], write] = valid
+    kept = cache.valid[pick]  # [M, size] (a view when rows is None)
     age = (write[:, :, None] - torch.arange(size, device=dev)) % size  # [M or 1, n, size]: 0 = the query itself
     allowed = ((age < cache.band) & kept[:, None] | (age == 0))[:, None]  # [M, 1, n, size]
     last = len(gpt.h) - 1
     for i, block in enumerate(gpt.h):
         q, k, v = _qkv(block.attn, block.ln_1(x), None if i < last else torch.tensor([n - 1], device=dev))
         keys, values = cache.keys[i], cache.values[i]
-        if contiguous:
-            keys[:, :, p0:p0 + n], values[:, :, p0:p0 + n] = k, v
+        if aligned:
+            keys[pick, :, at], values[pick, :, at] = k, v
         else:
-            keys[rows_t, :, write], values[rows_t, :, write] = k.transpose(1, 2), v.transpose(1, 2)
-            keys, values = keys[rows_t[:, 0]], values[rows_t[:, 0]]
-        x = _attend(block, x if i < last else x[:, -1:], q, keys, values,
+            keys[pick[:, None], :, at], values[pick[:, None], :, at] = k.transpose(1, 2), v.transpose(1, 2)
+        x = _attend(block, x if i < last else x[:, -1:], q, keys[pick], values[pick],
                     allowed if i < last else allowed[:, :, -1:], False)
-    if rows is None:
-        cache.next[:] = (start + n) % size
-    else:
-        cache.next[rows] = (start + n) % size
+    cache.next[slice(None) if rows is None else rows] = (start + n) % size
+    if aligned:
+        cache.clock = (p0 + n) % size
     return gpt.ln_f(x[:, -1])
 
 
