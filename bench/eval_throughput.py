@@ -218,11 +218,12 @@ def main() -> None:
     # if every act() ran at the GEMM rate and nothing else cost time: the exact path's ceiling
     ceiling = 1 / (env_s_per_step + flops / (gemm * 1e9))
     result = {
-        "machine": machine(), "env_id": env_id, "model": args.model or "random weights", "num_envs": args.num_envs,
+        "machine": machine(), "command": " ".join(["python", "bench/eval_throughput.py", *sys.argv[1:]]),
+        "env_id": env_id, "model": args.model or "random weights", "num_envs": args.num_envs,
         "hf_loop": {"env_steps_per_s": hf_rate, "env_step_share": hf_env_share, "env_steps": hf_steps},
         "seqrl": {"env_steps_per_s": rate, "env_step_share": res.env_step_seconds / res.total_seconds,
                   "env_steps": int(sum(res.lengths)), "mean_return": float(np.mean(res.returns)),
-                  "model_mflop_per_env_step": flops / 1e6,
+                  "model_mflop_per_env_step": flops / 1e6, "policy_us_per_env_step": 1e6 * model_s / sum(res.lengths),
                   "model_gflops": flops * sum(res.lengths) / model_s / 1e9},
         "seqrl_streamed": {"model": args.banded_model or "random weights", "attention_band":
                            banded.cfg.attention_band, "context_len": banded.cfg.context_len,
@@ -230,6 +231,9 @@ def main() -> None:
                            "env_step_share": stream.env_step_seconds / stream.total_seconds,
                            "env_steps": int(sum(stream.lengths)), "mean_return": float(np.mean(stream.returns)),
                            "speedup_vs_hf_loop": stream_rate / hf_rate,
+                           "policy_us_per_env_step": 1e6 * (stream.total_seconds - stream.env_step_seconds)
+                           / sum(stream.lengths),
+                           "env_us_per_env_step": 1e6 * stream.env_step_seconds / sum(stream.lengths),
                            "exactness": stream_exactness(banded, env_id, 4 if args.quick else 8,
                                                          100 if args.quick else 300)},
         "gemm_256_gflops": gemm, "exact_ceiling_env_steps_per_s": ceiling,
@@ -246,6 +250,8 @@ def main() -> None:
     st = result["seqrl_streamed"]
     print(f"{f'seqrl ({args.num_envs} envs, banded, KV stream)':<28} {stream_rate:>12.0f} "
           f"{100 * st['env_step_share']:>16.0f}%")
+    print(f"per env step: policy and loop {st['policy_us_per_env_step']:.0f} us, env.step {st['env_us_per_env_step']:.0f} us "
+          f"(stream); policy and loop {result['seqrl']['policy_us_per_env_step']:.0f} us (recompute)")
     print(f"speedup: recompute {result['recompute_speedup_vs_hf_loop']:.1f}x, stream {st['speedup_vs_hf_loop']:.1f}x"
           f"   peak RSS {result['peak_rss_mb']:.0f} MB")
     print(f"stream vs recomputing its {st['context_len']}-step training window: actions differ by up to "

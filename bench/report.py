@@ -127,7 +127,8 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                 "only the state tokens the loss reads, and its dropout draws 16 random bits per element. A "
                 f"256x256 fp32 GEMM runs at {train['gemm_256_gflops']:.0f} GFLOP/s on the same core.", ""]
     if ev:
-        out += [f"`python bench/eval_throughput.py --json bench/results/eval_throughput.json` "
+        command = ev.get("command", "python bench/eval_throughput.py --json bench/results/eval_throughput.json")
+        out += [f"`{command}` "
                 f"({fmt_machine(ev['machine'])}, Hopper-v5, {ev['model']}):", "",
                 "| rollout | env steps/s | time in env.step |", "|---|---|---|",
                 f"| HF blog loop (1 env, K-step window re-fed, no cache) | {ev['hf_loop']['env_steps_per_s']:.0f} | "
@@ -136,7 +137,7 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                 f"{ev['seqrl']['env_steps_per_s']:.0f} | {100 * ev['seqrl']['env_step_share']:.0f}% |"]
         st = ev.get("seqrl_streamed")
         if st:
-            out += [f"| seqrl evaluator ({ev['num_envs']} envs), DT trained with `--attention-band "
+            out += [f"| seqrl evaluator ({ev['num_envs']} envs), DT with `--attention-band "
                     f"{st['attention_band']}`, key/value stream | {st['env_steps_per_s']:.0f} | "
                     f"{100 * st['env_step_share']:.0f}% |", "",
                     f"Speedup over the HF loop: {ev['recompute_speedup_vs_hf_loop']:.1f}x recomputing the window, "
@@ -144,6 +145,10 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                     f"over {st['exactness']['envs']} envs x {st['exactness']['steps']} steps its actions differ from "
                     f"recomputing the model's {st['context_len']}-step training window by at most "
                     f"{st['exactness']['max_action_diff']:.1e}."]
+            if "policy_us_per_env_step" in st:
+                out += ["", f"Per env step the stream spends {st['policy_us_per_env_step']:.0f} us in the policy and "
+                        f"the loop and {st['env_us_per_env_step']:.0f} us in `env.step` (recomputing the window: "
+                        f"{ev['seqrl']['policy_us_per_env_step']:.0f} us in the policy)."]
         else:
             out += ["", f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
         if "exact_ceiling_speedup" in ev:
