@@ -194,16 +194,18 @@ def gpt2_stream(
     kept = cache.valid[pick]  # [M, size] (a view when rows is None)
     age = (write[:, :, None] - torch.arange(size, device=dev)) % size  # [M or 1, n, size]: 0 = the query itself
     allowed = ((age < cache.band) & kept[:, None] | (age == 0))[:, None]  # [M, 1, n, size]
+    final = allowed[:, :, -1:]  # the last block's one query
     last = len(gpt.h) - 1
+    only_last = torch.tensor([n - 1], device=dev)
     for i, block in enumerate(gpt.h):
-        q, k, v = _qkv(block.attn, block.ln_1(x), None if i < last else torch.tensor([n - 1], device=dev))
+        q, k, v = _qkv(block.attn, block.ln_1(x), None if i < last else only_last)
         keys, values = cache.keys[i], cache.values[i]
         if aligned:
             keys[pick, :, at], values[pick, :, at] = k, v
         else:
             keys[pick[:, None], :, at], values[pick[:, None], :, at] = k.transpose(1, 2), v.transpose(1, 2)
-        x = _attend(block, x if i < last else x[:, -1:], q, keys[pick], values[pick],
-                    allowed if i < last else allowed[:, :, -1:], False)
+        x = _attend(block, x if i < last else x[:, -1:], q, keys[pick], values[pick], allowed if i < last else final,
+                    False)
     cache.next[slice(None) if rows is None else rows] = (start + n) % size
     if aligned:
         cache.clock = (p0 + n) % size
