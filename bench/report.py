@@ -127,7 +127,8 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                 "only the state tokens the loss reads, and its dropout draws 16 random bits per element. A "
                 f"256x256 fp32 GEMM runs at {train['gemm_256_gflops']:.0f} GFLOP/s on the same core.", ""]
     if ev:
-        command = ev.get("command", "python bench/eval_throughput.py --json bench/results/eval_throughput.json")
+        command = display_command(ev.get("command", "python bench/eval_throughput.py")) + \
+            " --json bench/results/eval_throughput.json"
         out += [f"`{command}` "
                 f"({fmt_machine(ev['machine'])}, Hopper-v5, {ev['model']}):", "",
                 "| rollout | env steps/s | time in env.step |", "|---|---|---|",
