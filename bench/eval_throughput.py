@@ -239,7 +239,9 @@ def main() -> None:
         "gemm_256_gflops": gemm, "exact_ceiling_env_steps_per_s": ceiling,
         "exact_ceiling_speedup": ceiling / hf_rate,
         "recompute_speedup_vs_hf_loop": rate / hf_rate,
-        "speedup_vs_hf_loop": max(rate, stream_rate) / hf_rate,  # the faster exact path
+        # the faster exact evaluator; the stream needs a model trained with a band (another model than the peer's)
+        "speedup_vs_hf_loop": max(rate, stream_rate) / hf_rate,
+        "speedup_vs_hf_loop_path": "stream (banded model)" if stream_rate > rate else "recompute",
         "fast_path_candidates": fast_path_candidates(model, env_id, 4 if args.quick else 8, 100 if args.quick else 300),
         "peak_rss_mb": peak_rss_mb(),
     }

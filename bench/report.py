@@ -145,7 +145,9 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                     f"{st['speedup_vs_hf_loop']:.1f}x streaming a banded model ({st['model']}). The stream is exact: "
                     f"over {st['exactness']['envs']} envs x {st['exactness']['steps']} steps its actions differ from "
                     f"recomputing the model's {st['context_len']}-step training window by at most "
-                    f"{st['exactness']['max_action_diff']:.1e}."]
+                    f"{st['exactness']['max_action_diff']:.1e}"
+                    + (" (random weights at GPT-2's init, where every window agrees closely: a weak check)."
+                       if st["model"] == "random weights" else ".")]
             if "policy_us_per_env_step" in st:
                 out += ["", f"Per env step the stream spends {st['policy_us_per_env_step']:.0f} us in the policy and "
                         f"the loop and {st['env_us_per_env_step']:.0f} us in `env.step` (recomputing the window: "

@@ -177,7 +177,7 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
     start = 0
     if cfg.resume and existing:
         start = load_checkpoint(existing[-1], accelerator, model, optimizer, scheduler, sampler, training_dict,
-                                dataclasses.asdict(model_cfg))
+                                model_cfg)
         if main:
             print(f"resumed from {existing[-1]} (step {start})")
     elif cfg.resume and main:
@@ -318,10 +318,15 @@ RESUME_MAY_DIFFER = {"out", "steps", "resume", "eval_every", "eval_episodes", "e
 
 
 def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, scheduler: Any,
-                    sampler: WindowSampler, training_dict: dict[str, Any], model_dict: dict[str, Any]) -> int:
-    """Restore everything saved by save_checkpoint; returns the step to continue from."""
+                    sampler: WindowSampler, training_dict: dict[str, Any], model_cfg: Any) -> int:
+    """Restore everything saved by save_checkpoint; returns the step to continue from.
+
+    A model option the checkpoint does not record (added to seqrl after it was written) counts as its default.
+    """
     state = json.loads((path / "state.json").read_text())
-    saved = {**state["training"], **state.get("model", {})}
+    defaults = {f.name: f.default for f in dataclasses.fields(model_cfg) if f.default is not dataclasses.MISSING}
+    saved = {**state["training"], **(json.loads(json.dumps({**defaults, **state["model"]})) if "model" in state else {})}
+    model_dict = dataclasses.asdict(model_cfg)
     current = {**training_dict, **(json.loads(json.dumps(model_dict)) if "model" in state else {})}
     may_differ = RESUME_MAY_DIFFER - ({"steps"} if training_dict["schedule"] == "cosine" else set())
     changed = [k for k in current if k not in may_differ and saved.get(k) != current[k]]

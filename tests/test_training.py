@@ -92,6 +92,22 @@ def test_refuses_to_overwrite_a_run_and_checks_resume_options(synthetic, tmp_pat
         fit(cfg(cosine, steps=6, schedule="cosine", resume=True), TINY_DT, synthetic)
 
 
+def test_resumes_a_checkpoint_written_before_a_model_option_existed(synthetic, tmp_path):
+    """A model option missing from an older checkpoint's state.json counts as its default."""
+    import dataclasses
+
+    out = tmp_path / "run"
+    fit(cfg(out, steps=3), TINY_DT, synthetic)
+    state_file = out / "checkpoints" / "step-3" / "state.json"
+    state = json.loads(state_file.read_text())
+    del state["model"]["attention_band"]  # as written before --attention-band existed
+    state_file.write_text(json.dumps(state))
+    with pytest.raises(SeqrlError, match="--attention-band 0 -> 2"):
+        fit(cfg(out, steps=6, resume=True), dataclasses.replace(TINY_DT, attention_band=2), synthetic)
+    fit(cfg(out, steps=6, resume=True), TINY_DT, synthetic)
+    assert [p.name for p in checkpoints(out)][-1] == "step-6"
+
+
 @pytest.mark.parametrize("kw, message", [
     ({"steps": 0}, "--steps must be > 0"), ({"schedule": "linear"}, "--schedule must be one of"),
     ({"mixed_precision": "int8"}, "--mixed-precision"), ({"batch_size": -1}, "--batch-size"),

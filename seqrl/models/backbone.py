@@ -144,12 +144,15 @@ class SlidingCache:
     the slot the other rows write next, so rows that step together keep writing the same slots.
     """
 
-    def __init__(self, gpt: GPT2Model, batch: int, band: int, n: int, device: torch.device | str = "cpu"):
+    def __init__(self, gpt: GPT2Model, batch: int, band: int, n: int):
         heads, hd = gpt.config.n_head, gpt.config.n_embd // gpt.config.n_head
+        weight = gpt.h[0].attn.c_attn.weight  # the cache lives where the model does, in its dtype
+        device, dtype = weight.device, weight.dtype
         self.band, self.n = band, n
         self.size = -(-(band + n - 1) // n) * n
-        self.keys = [torch.zeros(batch, heads, self.size, hd, device=device) for _ in gpt.h]  # [B, heads, size, hd]
-        self.values = [torch.zeros(batch, heads, self.size, hd, device=device) for _ in gpt.h]
+        shape = (batch, heads, self.size, hd)
+        self.keys = [torch.zeros(shape, device=device, dtype=dtype) for _ in gpt.h]  # per block [B, heads, size, hd]
+        self.values = [torch.zeros(shape, device=device, dtype=dtype) for _ in gpt.h]
         self.valid = torch.zeros(batch, self.size, dtype=torch.bool, device=device)  # [B, size]: a real token
         self.next = np.zeros(batch, dtype=np.int64)  # [B] slot of each row's next write
         self.clock = 0  # the slot the rows of the latest call write next
@@ -207,7 +210,7 @@ def gpt2_stream(
         x = _attend(block, x if i < last else x[:, -1:], q, keys[pick], values[pick], allowed if i < last else final,
                     False)
     cache.next[slice(None) if rows is None else rows] = (start + n) % size
-    if aligned:
+    if aligned and m == cache.valid.shape[0]:  # a call for every row sets the slot a cleared row restarts at
         cache.clock = (p0 + n) % size
     return gpt.ln_f(x[:, -1])
 

@@ -183,7 +183,7 @@ class DecisionTransformer(nn.Module):
         """Key/value memory for streaming `batch` episodes through a banded model (act_streaming)."""
         if self.band is None:
             raise SeqrlError("streaming needs a model trained with --attention-band")
-        return SlidingCache(self.gpt, batch, self.band, 3, self.state_mean.device)
+        return SlidingCache(self.gpt, batch, self.band, 3)
 
 
 class DTPolicy:
