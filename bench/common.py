@@ -55,6 +55,13 @@ def gemm_gflops(n: int = 256, iters: int = 200) -> float:
     return 2 * n**3 * iters / (time.perf_counter() - t0) / 1e9
 
 
+def block_flops(embed_dim: int, new: int, queries: int, keys: int) -> float:
+    """Matmul FLOPs of one GPT-2 block: keys/values for `new` tokens; query, attention over `keys` keys,
+    projection and 4x MLP for `queries` tokens."""
+    h = embed_dim
+    return 2 * new * 2 * h * h + 2 * queries * 10 * h * h + 2 * 2 * queries * keys * h
+
+
 def dt_forward_flops(embed_dim: int, n_layer: int, context_len: int, last_queries: int | None = None) -> float:
     """Matmul FLOPs of one DT forward over a 3K-token window (per window).
 
@@ -62,11 +69,15 @@ def dt_forward_flops(embed_dim: int, n_layer: int, context_len: int, last_querie
     computes only the tokens it reads: K state tokens in training, 1 when acting); keys and values are
     computed for all 3K tokens. None: every token in every block, as GPT2Model computes it.
     """
-    h, n = embed_dim, 3 * context_len
-    full = 2 * n * 12 * h * h + 2 * 2 * n * n * h  # qkv, proj, 4x MLP; scores and values
+    n = 3 * context_len
     q = n if last_queries is None else last_queries
-    last = 2 * n * 2 * h * h + 2 * q * 10 * h * h + 2 * 2 * q * n * h  # keys/values of all; the rest at q
-    return (n_layer - 1) * full + last
+    return (n_layer - 1) * block_flops(embed_dim, n, n, n) + block_flops(embed_dim, n, q, n)
+
+
+def dt_stream_flops(embed_dim: int, n_layer: int, cache_slots: int) -> float:
+    """Matmul FLOPs of one streamed DT step (per env): 3 new tokens attend over the whole ring of
+    cache_slots keys (masked slots included), the last block computes only s_t."""
+    return (n_layer - 1) * block_flops(embed_dim, 3, 3, cache_slots) + block_flops(embed_dim, 3, 1, cache_slots)
 
 
 def hf_decision_transformer(obs_dim: int, act_dim: int, max_ep_len: int = 1000, embed: int = 128, n_layer: int = 3,

@@ -24,7 +24,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import dt_forward_flops, gemm_gflops, hf_decision_transformer, machine, peak_rss_mb, write_json  # noqa: E402
+from common import dt_forward_flops, dt_stream_flops, gemm_gflops, hf_decision_transformer, machine, peak_rss_mb, write_json  # noqa: E402
 
 from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.evaluation.rollout import rollout  # noqa: E402
@@ -233,6 +233,8 @@ def main() -> None:
                            "speedup_vs_hf_loop": stream_rate / hf_rate,
                            "policy_us_per_env_step": 1e6 * (stream.total_seconds - stream.env_step_seconds)
                            / sum(stream.lengths),
+                           "model_mflop_per_env_step": dt_stream_flops(banded.cfg.embed_dim, banded.cfg.n_layer,
+                                                                       banded.new_cache(1).size) / 1e6,
                            "env_us_per_env_step": 1e6 * stream.env_step_seconds / sum(stream.lengths),
                            "exactness": stream_exactness(banded, env_id, 4 if args.quick else 8,
                                                          100 if args.quick else 300)},
@@ -252,8 +254,9 @@ def main() -> None:
     st = result["seqrl_streamed"]
     print(f"{f'seqrl ({args.num_envs} envs, banded, KV stream)':<28} {stream_rate:>12.0f} "
           f"{100 * st['env_step_share']:>16.0f}%")
-    print(f"per env step: policy and loop {st['policy_us_per_env_step']:.0f} us, env.step {st['env_us_per_env_step']:.0f} us "
-          f"(stream); policy and loop {result['seqrl']['policy_us_per_env_step']:.0f} us (recompute)")
+    print(f"per env step: policy and loop {st['policy_us_per_env_step']:.0f} us, env.step {st['env_us_per_env_step']:.0f} us, "
+          f"{st['model_mflop_per_env_step']:.1f} MFLOP (stream); policy and loop "
+          f"{result['seqrl']['policy_us_per_env_step']:.0f} us (recompute)")
     print(f"speedup: recompute {result['recompute_speedup_vs_hf_loop']:.1f}x, stream {st['speedup_vs_hf_loop']:.1f}x"
           f"   peak RSS {result['peak_rss_mb']:.0f} MB")
     print(f"stream vs recomputing its {st['context_len']}-step training window: actions differ by up to "

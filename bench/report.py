@@ -149,9 +149,11 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                     + (" (random weights at GPT-2's init, where every window agrees closely: a weak check)."
                        if st["model"] == "random weights" else ".")]
             if "policy_us_per_env_step" in st:
+                flops = (f", for {st['model_mflop_per_env_step']:.1f} MFLOP of model work (the window: "
+                         f"{ev['seqrl']['model_mflop_per_env_step']:.0f})" if "model_mflop_per_env_step" in st else "")
                 out += ["", f"Per env step the stream spends {st['policy_us_per_env_step']:.0f} us in the policy and "
-                        f"the loop and {st['env_us_per_env_step']:.0f} us in `env.step` (recomputing the window: "
-                        f"{ev['seqrl']['policy_us_per_env_step']:.0f} us in the policy)."]
+                        f"the loop{flops}, and {st['env_us_per_env_step']:.0f} us in `env.step` (recomputing the "
+                        f"window: {ev['seqrl']['policy_us_per_env_step']:.0f} us in the policy)."]
         else:
             out += ["", f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
         if "exact_ceiling_speedup" in ev:
