@@ -160,7 +160,7 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
             sq = ev["seqrl"]
             out += ["", f"The exact window costs {sq['model_mflop_per_env_step']:.0f} MFLOP per env step, run at "
                     f"{sq['model_gflops']:.0f} GFLOP/s (a 256x256 GEMM: {ev['gemm_256_gflops']:.0f}). Even at the "
-                    f"GEMM rate with no other cost, the exact path would reach {ev['exact_ceiling_env_steps_per_s']:.0f}"
+                    f"GEMM rate with no other cost, recomputing the window would reach {ev['exact_ceiling_env_steps_per_s']:.0f}"
                     f" env steps/s, {ev['exact_ceiling_speedup']:.1f}x the HF loop."]
         cand = ev.get("fast_path_candidates")
         if cand:
