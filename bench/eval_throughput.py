@@ -104,6 +104,41 @@ def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
     hf.load_state_dict(new, strict=False)
 
 
+def policy_history(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> tuple[torch.Tensor, ...]:
+    """Roll num_envs envs `steps` steps with DTPolicy, commanded 3600 (envs that fall keep stepping: the
+    histories stay valid inputs).  -> observations [E, T, obs_dim], targets [E, T], actions [E, T, act_dim]"""
+    envs = [gym.make(env_id) for _ in range(num_envs)]
+    policy = DTPolicy(model, num_envs)
+    obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
+    policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
+    reward, slots = np.zeros(num_envs), np.arange(num_envs)
+    o, r, a = [], [], []
+    for _ in range(steps):
+        action = policy.act(obs, reward, slots)
+        o.append(torch.as_tensor(obs, dtype=torch.float32))
+        r.append(policy.rtg[:, -1].clone())
+        a.append(torch.as_tensor(action, dtype=torch.float32))
+        out = [e.step(x) for e, x in zip(envs, action)]
+        obs, reward = np.stack([x[0] for x in out]), np.array([x[1] for x in out])
+    return torch.stack(o, 1), torch.stack(r, 1), torch.stack(a, 1)
+
+
+def step_windows(o: torch.Tensor, r: torch.Tensor, a: torch.Tensor, k: int) -> list[tuple[torch.Tensor, ...]]:
+    """For each step t, the k-step window model.act() takes there: left-padded at the episode start, the
+    action slot of step t still empty. o [E, T, obs_dim], r [E, T], a [E, T, act_dim] from policy_history."""
+    e, steps = r.shape
+    pad = lambda x: torch.cat([torch.zeros(e, k - 1, *x.shape[2:], dtype=x.dtype), x], 1)  # noqa: E731
+    o, r, a = pad(o), pad(r), pad(a)
+    ts, mask = pad(torch.arange(steps).expand(e, steps)), pad(torch.ones(e, steps, dtype=torch.int64))
+    windows = []
+    for t in range(steps):  # the window ending at step t: padded rows t .. t+k-1
+        w = slice(t, t + k)
+        actions = a[:, w].clone()
+        actions[:, -1] = 0
+        windows.append((o[:, w], actions, r[:, w], ts[:, w], mask[:, w]))
+    return windows
+
+
 def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> dict:
     """How far two shortcuts move the actions off the exact K-step recompute, on the same histories.
 
@@ -112,23 +147,10 @@ def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int,
     whole history in which each token sees its last 3K-1 tokens, so deeper layers' keys/values of old
     tokens carry tokens the exact window has dropped. Max |action difference| from step K on, raw units.
     """
-    envs = [gym.make(env_id) for _ in range(num_envs)]
-    policy = DTPolicy(model, num_envs)
-    obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
-    policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
-    reward, slots, k = np.zeros(num_envs), np.arange(num_envs), model.cfg.context_len
-    windows, exact = [], []
-    for _ in range(steps):  # envs that fall keep stepping: the histories stay valid inputs
-        action = policy.act(obs, reward, slots)
-        windows.append([b.clone() for b in (policy.obs, policy.actions, policy.rtg, policy.timesteps, policy.mask)])
-        windows[-1][1][:, -1] = 0  # the window act() saw: the action slot was still empty
-        exact.append(torch.as_tensor(action, dtype=torch.float32))
-        out = [e.step(a) for e, a in zip(envs, action)]
-        obs, reward = np.stack([o[0] for o in out]), np.array([o[1] for o in out])
-    exact = torch.stack(exact, 1)  # [E, T, act_dim]
+    k = model.cfg.context_len
+    o, r, exact = policy_history(model, env_id, num_envs, steps)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        bf16 = torch.stack([model.act(*w).float() for w in windows], 1)
-    o, r = (torch.stack([w[i][:, -1] for w in windows], 1) for i in (0, 2))  # each step's state and target
+        bf16 = torch.stack([model.act(*w).float() for w in step_windows(o, r, exact, k)], 1)
     with torch.no_grad():
         h = model.hidden_states(o, exact, r, torch.arange(steps).expand(num_envs, steps),
                                 torch.ones(num_envs, steps, dtype=torch.int64), band=3 * k - 1)
@@ -139,37 +161,11 @@ def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int,
 
 
 def stream_exactness(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> dict:
-    """Max |streamed action - model.act on the context_len-step training window ending at that step|.
-
-    Rolls num_envs envs `steps` steps with the streaming policy (envs that fall keep stepping), then
-    recomputes every action from its window, left-padded at the episode start. Raw action units.
-    """
-    envs = [gym.make(env_id) for _ in range(num_envs)]
-    policy = DTPolicy(model, num_envs)
-    obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
-    policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
-    reward, slots, k = np.zeros(num_envs), np.arange(num_envs), model.cfg.context_len
-    o, a, r = [], [], []
-    for _ in range(steps):
-        action = policy.act(obs, reward, slots)
-        o.append(torch.as_tensor(obs, dtype=torch.float32))
-        r.append(policy.rtg[:, -1].clone())
-        a.append(torch.as_tensor(action, dtype=torch.float32))
-        out = [e.step(x) for e, x in zip(envs, action)]
-        obs, reward = np.stack([x[0] for x in out]), np.array([x[1] for x in out])
-    streamed = torch.stack(a, 1)  # [E, T, act_dim]
-    pad = lambda x: torch.cat([torch.zeros(num_envs, k - 1, *x.shape[2:], dtype=x.dtype), x], 1)  # noqa: E731
-    o, a, r = pad(torch.stack(o, 1)), pad(streamed), pad(torch.stack(r, 1))
-    ts = pad(torch.arange(steps).expand(num_envs, steps))
-    mask = pad(torch.ones(num_envs, steps, dtype=torch.int64))
-    worst = 0.0
-    for t in range(steps):  # the window ending at step t: padded rows t .. t+k-1
-        w = slice(t, t + k)
-        actions = a[:, w].clone()
-        actions[:, -1] = 0  # act() saw an empty action slot
-        ref = model.act(o[:, w], actions, r[:, w], ts[:, w], mask[:, w])
-        worst = max(worst, float((ref - streamed[:, t]).abs().max()))
-    return {"max_action_diff": worst, "envs": num_envs, "steps": steps}
+    """Max |streamed action - model.act on the context_len-step training window ending at that step|,
+    over num_envs envs x `steps` steps of the streaming policy. Raw action units."""
+    o, r, streamed = policy_history(model, env_id, num_envs, steps)
+    ref = torch.stack([model.act(*w) for w in step_windows(o, r, streamed, model.cfg.context_len)], 1)
+    return {"max_action_diff": float((ref - streamed).abs().max()), "envs": num_envs, "steps": steps}
 
 
 def main() -> None:
@@ -190,7 +186,6 @@ def main() -> None:
         model = from_pretrained(args.model)
     else:
         torch.manual_seed(0)
-        env = gym.make(env_id)
         spec = DataSpec(obs_dim=11, act_dim=3, discrete=False, action_low=[-1.0] * 3, action_high=[1.0] * 3,
                         state_mean=[0.0] * 11, state_std=[1.0] * 11, max_ep_len=1000, env_id=env_id)
         model = DecisionTransformer(DTConfig(), spec).eval()
