@@ -154,7 +154,7 @@ def fast_path_candidates(model: DecisionTransformer, env_id: str, num_envs: int,
     with torch.no_grad():
         h = model.hidden_states(o, exact, r, torch.arange(steps).expand(num_envs, steps),
                                 torch.ones(num_envs, steps, dtype=torch.int64), band=3 * k - 1)
-        sliding = model.units.from_unit(model.action_output(h))
+        sliding = model.env_action(h)
     return {name: {"max_action_diff": float((x - exact)[:, k:].abs().max()),
                    "median_action_diff": float((x - exact)[:, k:].abs().amax(-1).median())}
             for name, x in (("bf16_recompute", bf16), ("sliding_kv_cache", sliding))}

@@ -137,6 +137,11 @@ class DecisionTransformer(nn.Module):
         out = self.predict_action(hidden)
         return out if self.spec.discrete else torch.tanh(out)
 
+    def env_action(self, hidden: torch.Tensor) -> torch.Tensor:
+        """[..., H] -> the action to take: raw continuous [..., act_dim] or greedy ints [...]."""
+        out = self.action_output(hidden)
+        return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
+
     def forward(self, batch: Batch) -> HeadOutput:
         """Masked action loss over the valid steps of the windows (MSE in unit space, or cross-entropy)."""
         pred = self.action_output(self.hidden_states(batch.observations, batch.actions, batch.returns_to_go,
@@ -158,9 +163,8 @@ class DecisionTransformer(nn.Module):
         attention_mask: torch.Tensor,  # [B, K], the last step valid
     ) -> torch.Tensor:
         """Action for the last step of each window: raw continuous [B, act_dim] or ints [B] (greedy)."""
-        out = self.action_output(self.hidden_states(observations, actions, returns_to_go, timesteps,
-                                                    attention_mask, last_only=True)[:, -1])
-        return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
+        return self.env_action(self.hidden_states(observations, actions, returns_to_go, timesteps, attention_mask,
+                                                  last_only=True)[:, -1])
 
     @torch.no_grad()
     def act_streaming(
@@ -176,8 +180,7 @@ class DecisionTransformer(nn.Module):
         """act() for a banded model, streamed: feeds a_{t-1}, R_t, s_t through the cache.  -> [M, act_dim] or [M]"""
         new = self.tokens(observations, actions, returns_to_go, timesteps)[:, 2:5]  # [M, 3, H]: a_{t-1}, R_t, s_t
         valid = attention_mask.bool()[:, [0, 1, 1]]
-        out = self.action_output(gpt2_stream(self.gpt, new, valid, cache, rows))
-        return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
+        return self.env_action(gpt2_stream(self.gpt, new, valid, cache, rows))
 
     def new_cache(self, batch: int) -> SlidingCache:
         """Key/value memory for streaming `batch` episodes through a banded model (act_streaming)."""
