@@ -154,6 +154,8 @@ def banded_model(data):
 def test_attention_band_needs_context_for_its_reach():
     with pytest.raises(SeqrlError, match="attention-band"):
         DTConfig(n_layer=3, context_len=20, attention_band=10)
+    with pytest.raises(SeqrlError, match="attention-band -1"):
+        DTConfig(attention_band=-1)
     assert DTConfig(n_layer=3, context_len=30, attention_band=10).attention_band == 10
 
 
