@@ -76,16 +76,26 @@ def causal_mask(attention_mask: torch.Tensor, band: Optional[int] = None) -> tor
     return (causal & attention_mask.bool()[:, None, :] | (i[None, :] == i[:, None]))[:, None]
 
 
-def _qkv(attn: nn.Module, y: torch.Tensor, queries: Optional[torch.Tensor]) -> tuple[torch.Tensor, ...]:
+def _linear(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """transformers' Conv1D (x @ weight + bias, weight [in, out]) as one addmm, without a module call."""
+    return torch.addmm(conv.bias, x.reshape(-1, x.shape[-1]), conv.weight).view(*x.shape[:-1], -1)
+
+
+def _norm(ln: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+    """The LayerNorm module's computation, without a module call (the stream runs ~10 per env step)."""
+    return F.layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)
+
+
+def _qkv(attn: nn.Module, y: torch.Tensor, queries: Optional[torch.Tensor | slice]) -> tuple[torch.Tensor, ...]:
     """Heads-shaped queries (at `queries` only, if given), keys and values of ln_1's output y [B, L, H]."""
     b, n, h = y.shape
     weight, bias = attn.c_attn.weight, attn.c_attn.bias  # Conv1D: y @ weight + bias, weight [H, 3H]
     if queries is None:
-        q, k, v = attn.c_attn(y).split(h, dim=2)
+        q, k, v = _linear(attn.c_attn, y).split(h, dim=2)
     else:  # keys/values for every token, queries (and all that follows) for the wanted ones
         k, v = torch.addmm(bias[h:], y.reshape(-1, h), weight[:, h:]).view(b, n, 2 * h).split(h, dim=2)
         q = torch.addmm(bias[:h], y[:, queries].reshape(-1, h), weight[:, :h]).view(b, -1, h)
-    return tuple(t.reshape(b, t.shape[1], attn.num_heads, attn.head_dim).transpose(1, 2) for t in (q, k, v))
+    return tuple(t.view(b, t.shape[1], attn.num_heads, attn.head_dim).transpose(1, 2) for t in (q, k, v))
 
 
 def _attend(block: nn.Module, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
@@ -104,14 +114,14 @@ def _attend(block: nn.Module, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
         o = dropout(weights, p_attn, training) @ v
     else:
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, scale=attn.scaling)
-    x = x + dropout(attn.c_proj(o.transpose(1, 2).reshape(b, nq, h)), attn.resid_dropout.p, training)
-    return x + dropout(mlp.c_proj(mlp.act(mlp.c_fc(block.ln_2(x)))), mlp.dropout.p, training)
+    x = x + dropout(_linear(attn.c_proj, o.transpose(1, 2).reshape(b, nq, h)), attn.resid_dropout.p, training)
+    return x + dropout(_linear(mlp.c_proj, mlp.act(_linear(mlp.c_fc, _norm(block.ln_2, x)))), mlp.dropout.p, training)
 
 
-def _block(block: nn.Module, x: torch.Tensor, allowed: torch.Tensor, queries: Optional[torch.Tensor],
+def _block(block: nn.Module, x: torch.Tensor, allowed: torch.Tensor, queries: Optional[torch.Tensor | slice],
            training: bool) -> torch.Tensor:
     """One GPT2Block's computation (pre-LN attention + MLP) with its own weights; outputs at `queries` only."""
-    q, k, v = _qkv(block.attn, block.ln_1(x), queries)
+    q, k, v = _qkv(block.attn, _norm(block.ln_1, x), queries)
     return _attend(block, x if queries is None else x[:, queries], q, k, v, allowed, training)
 
 
@@ -132,7 +142,7 @@ def gpt2_forward(
     for i, block in enumerate(gpt.h):
         q = queries if i == last else None
         x = _block(block, x, allowed if q is None else allowed[:, :, q], q, gpt.training)
-    return gpt.ln_f(x)
+    return _norm(gpt.ln_f, x)
 
 
 class SlidingCache:
@@ -154,8 +164,13 @@ class SlidingCache:
         self.keys = [torch.zeros(shape, device=device, dtype=dtype) for _ in gpt.h]  # per block [B, heads, size, hd]
         self.values = [torch.zeros(shape, device=device, dtype=dtype) for _ in gpt.h]
         self.valid = torch.zeros(batch, self.size, dtype=torch.bool, device=device)  # [B, size]: a real token
-        self.next = np.zeros(batch, dtype=np.int64)  # [B] slot of each row's next write
+        self.next = np.zeros(batch, dtype=np.int64)  # [B] slot of each row's next write (a multiple of n)
         self.clock = 0  # the slot the rows of the latest call write next
+        # which slots the n tokens written from slot p see, for each of the size / n write positions p:
+        # age 0 is the token itself, ages below band its reach (when the slot holds a real token)
+        query = torch.arange(0, self.size, n, device=device)[:, None] + torch.arange(n, device=device)
+        age = (query[:, :, None] - torch.arange(self.size, device=device)) % self.size  # [size / n, n, size]
+        self.reach, self.itself = age < band, age == 0
 
     def clear(self, rows: np.ndarray) -> None:
         """Forget the history of `rows` ([M] int64), e.g. at an episode start."""
@@ -180,39 +195,36 @@ def gpt2_stream(
     m, n, _ = x.shape
     if n != cache.n:
         raise ValueError(f"this cache takes {cache.n} tokens per call; got {n}")
-    size, dev = cache.size, x.device
+    dev = x.device
     start = cache.next if rows is None else cache.next[rows]  # [M]
     p0 = int(start[0])
     aligned = bool((start == p0).all())  # the common case: the rows write the same slots
     pick = slice(None) if rows is None else torch.as_tensor(rows, device=dev)  # rows of the cache
     if aligned:
-        write = torch.arange(p0, p0 + n, device=dev)[None]  # [1, n]
         at = slice(p0, p0 + n)
         cache.valid[pick, at] = valid
+        reach, itself = cache.reach[p0 // n], cache.itself[p0 // n]  # [n, size]
     else:
-        write = torch.as_tensor(start, device=dev)[:, None] + torch.arange(n, device=dev)  # [M, n]
-        at = write
+        at = torch.as_tensor(start, device=dev)[:, None] + torch.arange(n, device=dev)  # [M, n]
         pick = torch.arange(m, device=dev) if rows is None else pick
-        cache.valid[pick[:, None], write] = valid
-    kept = cache.valid[pick]  # [M, size] (a view when rows is None)
-    age = (write[:, :, None] - torch.arange(size, device=dev)) % size  # [M or 1, n, size]: 0 = the query itself
-    allowed = ((age < cache.band) & kept[:, None] | (age == 0))[:, None]  # [M, 1, n, size]
-    final = allowed[:, :, -1:]  # the last block's one query
+        cache.valid[pick[:, None], at] = valid
+        which = torch.as_tensor(start // n, device=dev)
+        reach, itself = cache.reach[which], cache.itself[which]  # [M, n, size]
+    allowed = (reach & cache.valid[pick][:, None] | itself)[:, None]  # [M, 1, n, size]
     last = len(gpt.h) - 1
-    only_last = torch.tensor([n - 1], device=dev)
     for i, block in enumerate(gpt.h):
-        q, k, v = _qkv(block.attn, block.ln_1(x), None if i < last else only_last)
+        q, k, v = _qkv(block.attn, _norm(block.ln_1, x), None if i < last else slice(n - 1, None))
         keys, values = cache.keys[i], cache.values[i]
         if aligned:
             keys[pick, :, at], values[pick, :, at] = k, v
         else:
             keys[pick[:, None], :, at], values[pick[:, None], :, at] = k.transpose(1, 2), v.transpose(1, 2)
-        x = _attend(block, x if i < last else x[:, -1:], q, keys[pick], values[pick], allowed if i < last else final,
-                    False)
-    cache.next[slice(None) if rows is None else rows] = (start + n) % size
+        x = _attend(block, x if i < last else x[:, -1:], q, keys[pick], values[pick],
+                    allowed if i < last else allowed[:, :, -1:], False)
+    cache.next[slice(None) if rows is None else rows] = (start + n) % cache.size
     if aligned and m == cache.valid.shape[0]:  # a call for every row sets the slot a cleared row restarts at
-        cache.clock = (p0 + n) % size
-    return gpt.ln_f(x[:, -1])
+        cache.clock = (p0 + n) % cache.size
+    return _norm(gpt.ln_f, x[:, -1])
 
 
 def gpt2_init(module: nn.Module, std: float = 0.02) -> None:
