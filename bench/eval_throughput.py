@@ -168,6 +168,29 @@ def stream_exactness(model: DecisionTransformer, env_id: str, num_envs: int, ste
     return {"max_action_diff": float((ref - streamed).abs().max()), "envs": num_envs, "steps": steps}
 
 
+def policy_call_profile(model: DecisionTransformer, num_envs: int, calls: int = 200) -> dict:
+    """What one DTPolicy.act for num_envs envs costs, all slots stepping: microseconds (CPU time, so a process
+    sharing the machine does not count) and the number of PyTorch operators it runs (torch.profiler's
+    top-level aten events), i.e. how much of a call is per-operator overhead rather than arithmetic."""
+    from torch.profiler import ProfilerActivity, profile
+
+    policy = DTPolicy(model, num_envs)
+    policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
+    g = np.random.default_rng(0)
+    obs, reward, slots = g.normal(size=(num_envs, model.spec.obs_dim)), np.ones(num_envs), np.arange(num_envs)
+    for _ in range(model.cfg.context_len):  # a full history
+        policy.act(obs, reward, slots)
+    t0 = time.process_time()
+    for _ in range(calls):
+        policy.act(obs, reward, slots)
+    us = 1e6 * (time.process_time() - t0) / calls
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(10):
+            policy.act(obs, reward, slots)
+    ops = sum(1 for e in prof.events() if e.cpu_parent is None and e.name.startswith("aten::")) / 10
+    return {"num_envs": num_envs, "cpu_us_per_call": us, "aten_ops_per_call": ops, "cpu_us_per_op": us / ops}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a trained seqrl DT on Hopper-v5 (default: random weights)")
@@ -232,7 +255,8 @@ def main() -> None:
                                                                        banded.new_cache(1).size) / 1e6,
                            "env_us_per_env_step": 1e6 * stream.env_step_seconds / sum(stream.lengths),
                            "exactness": stream_exactness(banded, env_id, 4 if args.quick else 8,
-                                                         100 if args.quick else 300)},
+                                                         100 if args.quick else 300),
+                           "call_profile": policy_call_profile(banded, args.num_envs)},
         "gemm_256_gflops": gemm, "exact_ceiling_env_steps_per_s": ceiling,
         "exact_ceiling_speedup": ceiling / hf_rate,
         "recompute_speedup_vs_hf_loop": rate / hf_rate,
@@ -252,6 +276,10 @@ def main() -> None:
     print(f"per env step: policy and loop {st['policy_us_per_env_step']:.0f} us, env.step {st['env_us_per_env_step']:.0f} us, "
           f"{st['model_mflop_per_env_step']:.1f} MFLOP (stream); policy and loop "
           f"{result['seqrl']['policy_us_per_env_step']:.0f} us (recompute)")
+    cp = st["call_profile"]
+    print(f"one streamed act() for {cp['num_envs']} envs: {cp['cpu_us_per_call']:.0f} us CPU, {cp['aten_ops_per_call']:.0f} "
+          f"PyTorch ops ({cp['cpu_us_per_op']:.1f} us each); its {st['model_mflop_per_env_step'] * cp['num_envs']:.0f} MFLOP "
+          f"at the GEMM rate: {st['model_mflop_per_env_step'] * cp['num_envs'] / gemm * 1e3:.0f} us")
     print(f"speedup: recompute {result['recompute_speedup_vs_hf_loop']:.1f}x, stream {st['speedup_vs_hf_loop']:.1f}x"
           f"   peak RSS {result['peak_rss_mb']:.0f} MB")
     print(f"stream vs recomputing its {st['context_len']}-step training window: actions differ by up to "
