@@ -34,16 +34,27 @@ from seqrl.training import make_spec  # noqa: E402
 
 
 def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: int,
-               steps: int) -> tuple[float, float, bool]:
+               steps: int) -> tuple[float, float, bool, float]:
     """Median ms per planned env step, cached and uncached, at the same states of one Hopper episode.
 
     The cached policy drives the episode; after `context` steps (a full context, the steady state)
     each of the next `steps` states is also planned by an uncached policy given the same context and
-    random state. Returns (cached ms, uncached ms, whether both chose the same actions)."""
+    random state. Returns (cached ms, uncached ms, whether both chose the same actions, the share of the cached
+    path's time spent recomputing whole windows: at the first token of a plan and wherever the window moves)."""
     import copy
 
     env = gym.make("Hopper-v5")
     obs, _ = env.reset(seed=0)
+    spent = {"window": 0.0, "token": 0.0}  # cached path: forwards over a whole (moved) window vs one new token
+    forward = model.cached_logits
+
+    def timed_forward(tokens, *args):
+        t0 = time.perf_counter()
+        out = forward(tokens, *args)
+        spent["window" if tokens.shape[1] > 1 else "token"] += time.perf_counter() - t0
+        return out
+
+    model.cached_logits = timed_forward
     opts = {"beam_width": beam, "horizon": horizon, "plan_context": context}
     cached = TTPolicy(model, 1, use_cache=True, **opts)
     cached.reset(np.zeros(1), np.arange(1), np.arange(1))
@@ -66,7 +77,11 @@ def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: i
         reward = np.array([r])
         if term or trunc:
             raise SystemExit("bench: the episode ended during warm-up; use another --model or fewer --steps")
-    return 1000 * float(np.median(times[True])), 1000 * float(np.median(times[False])), same
+        if i == context - 1:  # the timed steps start: count their cached forwards only
+            spent.update(window=0.0, token=0.0)
+    del model.cached_logits
+    share = spent["window"] / sum(times[True])
+    return 1000 * float(np.median(times[True])), 1000 * float(np.median(times[False])), same, share
 
 
 def logit_gap(model: TrajectoryTransformer, rows: int = 64, transitions: int = 3) -> float:
@@ -113,13 +128,14 @@ def main() -> None:
     steps = 1 if args.quick else args.steps
     rows = []
     print(f"{'beam':>5} {'horizon':>7} {'context':>7} {'cached ms/step':>15} {'uncached ms/step':>17} "
-          f"{'speedup':>8} same plan")
+          f"{'speedup':>8} same plan window recompute")
     for beam, horizon, context in settings:
-        cached, uncached, same = time_plans(model, beam, horizon, context, steps)
+        cached, uncached, same, share = time_plans(model, beam, horizon, context, steps)
         rows.append({"beam_width": beam, "horizon": horizon, "plan_context": context, "cached_ms_per_step": cached,
-                     "uncached_ms_per_step": uncached, "speedup": uncached / cached, "same_actions": same})
+                     "uncached_ms_per_step": uncached, "speedup": uncached / cached, "same_actions": same,
+                     "cached_window_recompute_share": share})
         print(f"{beam:>5} {horizon:>7} {context:>7} {cached:>15.0f} {uncached:>17.0f} {uncached / cached:>7.1f}x "
-              f"{same}", flush=True)
+              f"{str(same):>9} {100 * share:>13.0f}%", flush=True)
     gap = logit_gap(model)
     print(f"largest |logit difference| cached vs uncached over 3 sliding-window transitions: {gap:.1e}")
     write_json(args.json, {"machine": machine(), "max_logit_difference": gap, "model": args.model or "random weights (paper size, context 5)",

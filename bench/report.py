@@ -86,16 +86,22 @@ def plan_section(plan: dict) -> list[str]:
            f"thread, TT `{relative(plan['model'])}`, n_expand {plan['n_expand']}, window {plan['plan_window']} transitions, "
            "Hopper-v5, one env, planning the same states both ways):", "",
            "| beam | horizon | context transitions | cached ms / env step | uncached ms / env step | speedup | "
-           "same actions |", "|---|---|---|---|---|---|---|"]
+           "same actions | cached time in window recomputes |", "|---|---|---|---|---|---|---|---|"]
     for r in plan["settings"]:
+        share = r.get("cached_window_recompute_share")
         out.append(f"| {r['beam_width']} | {r['horizon']} | {r['plan_context']} | {r['cached_ms_per_step']:.0f} | "
-                   f"{r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x | {r['same_actions']} |")
+                   f"{r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x | {r['same_actions']} | "
+                   f"{'-' if share is None else f'{100 * share:.0f}%'} |")
     if "transition_dim" in plan:
         w, d = plan["plan_window"], plan["transition_dim"]
-        out += ["", f"The window ({w} transitions of {d} tokens) moves once per imagined transition, and each move "
-                "recomputes it for every beam: per transition the uncached path runs "
-                f"{d} forwards of ~{w * d} tokens, the cached one a {w * d}-token recompute and {d} one-token steps, "
-                f"so the cache's gain is bounded near {w} x {d} / ({w} + 1) = {w * d / (w + 1):.1f}x at this window."]
+        out += ["", f"Where the plan outgrows the window ({w} transitions of {d} tokens), the paper's crop moves it "
+                "by a whole transition once per imagined transition, and then every token's position and visible "
+                "set change: any exact cache recomputes the window there, for every beam. Per transition the "
+                f"uncached path runs {d} window forwards and the cached one at least one, so the gain stays below "
+                f"{d}x even if its one-token steps were free. Those steps are not free: at one query per beam they "
+                "read every cached key and value of every block, and run the small per-token GEMMs, the rest of "
+                "the cached time in the table. Where the window never moves (the last row, the setting "
+                "`bench/quality.py` plans with), they are nearly the whole cost: only the prefix is a window forward."]
     if "peak_rss_mb" in plan:
         out += ["", f"Peak RSS {plan['peak_rss_mb']:.0f} MB."]
     if "max_logit_difference" in plan:

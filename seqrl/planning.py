@@ -11,9 +11,9 @@ plan_window * D - 1 tokens, cropped by whole transitions as the sequence grows (
 `TokenWindow` runs it with a key/value cache: it feeds only the new token while the window start stays
 put and recomputes the window in one batched pass when it moves, so the cached path computes exactly
 what the uncached one (`use_cache=False`: the full GPT-2 forward over the whole window every token)
-computes. With the paper's window (W = 5 transitions) the window moves once per imagined transition: per
-transition the uncached path runs D forwards of ~W * D tokens, the cached one a W * D-token recompute and
-D one-token steps, which bounds the cache's gain to about W * D / (W + 1) (13x for Hopper, D = 16).
+computes. With the paper's window (W = 5 transitions) the window moves once per imagined transition, and an exact
+cache must then recompute it: per transition the uncached path runs D window forwards, the cached one a
+window forward and D - 1 one-token steps, so the cache gains less than D (16 for Hopper).
 """
 
 from __future__ import annotations
