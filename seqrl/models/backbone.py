@@ -145,6 +145,26 @@ def gpt2_forward(
     return _norm(gpt.ln_f, x)
 
 
+def gpt2_extend(
+    gpt: GPT2Model,
+    x: torch.Tensor,  # [R, n, H] the next n embedded tokens of each row, position embedding added
+    allowed: torch.Tensor,  # [R, 1, n, filled + n] bool: what each new token may attend to
+    keys: list[torch.Tensor],  # per block [R, heads, capacity, hd]: positions [0, filled) hold earlier tokens
+    values: list[torch.Tensor],  # same layout
+    filled: int,  # positions already in keys/values; the new tokens' go to [filled, filled + n)
+) -> torch.Tensor:
+    """gpt2_forward() for n more tokens with a left-to-right key/value cache.  -> [R, n, H] after ln_f
+
+    (eval mode: no dropout). Writes the new tokens' keys and values into every block's buffers.
+    """
+    end = filled + x.shape[1]
+    for i, block in enumerate(gpt.h):
+        q, k, v = _qkv(block.attn, _norm(block.ln_1, x), None)
+        keys[i][:, :, filled:end], values[i][:, :, filled:end] = k, v
+        x = _attend(block, x, q, keys[i][:, :, :end], values[i][:, :, :end], allowed, False)
+    return _norm(gpt.ln_f, x)
+
+
 class SlidingCache:
     """Keys and values of every block for the latest tokens of each batch row: a stream's memory.
 

@@ -23,7 +23,7 @@ from seqrl.data.spec import DataSpec
 from seqrl.data.tokenizers import Discretizer
 from seqrl.data.windows import Batch, FlatEpisodes
 from seqrl.errors import SeqrlError
-from seqrl.models.backbone import check_backbone, gpt2_backbone, gpt2_forward, gpt2_init
+from seqrl.models.backbone import check_backbone, gpt2_backbone, gpt2_extend, gpt2_forward, gpt2_init
 from seqrl.models.dt import HeadOutput
 
 
@@ -180,23 +180,11 @@ class TrajectoryTransformer(nn.Module):
         (The planner's fast path; tests check it against logits() and GPT2Model's own forward.)  -> [R, L, N]"""
         if self.training:
             raise RuntimeError("cached_logits is for inference: call model.eval() (it runs no dropout)")
-        r, n = tokens.shape
-        cols = torch.arange(start, start + n, device=tokens.device) % self.transition_dim
+        cols = torch.arange(start, start + tokens.shape[1], device=tokens.device) % self.transition_dim  # [L]
         x = self._embed(tokens, cols) + self.gpt.wpe(positions)  # [R, L, H]
-        end = kv.length + n
-        for i, block in enumerate(self.gpt.h):
-            attn = block.attn
-            q, k, v = (t.view(r, n, attn.num_heads, attn.head_dim).transpose(1, 2)
-                       for t in attn.c_attn(block.ln_1(x)).split(attn.split_size, dim=2))  # [R, heads, L, hd]
-            kv.keys[i][..., kv.length:end] = k.transpose(-1, -2)
-            kv.values[i][:, :, kv.length:end] = v
-            # plain attention: at one query per row, CPU's fused kernel costs more than these two matmuls
-            scores = (q @ kv.keys[i][..., :end]) * attn.scaling  # [R, heads, L, end]
-            o = scores.masked_fill(~mask, float("-inf")).softmax(-1) @ kv.values[i][:, :, :end]
-            x = x + attn.c_proj(o.transpose(1, 2).reshape(r, n, -1))
-            x = x + block.mlp(block.ln_2(x))
-        kv.length = end
-        return self._project(self.gpt.ln_f(x), cols)
+        out = gpt2_extend(self.gpt, x, mask, kv.keys, kv.values, kv.length)
+        kv.length += tokens.shape[1]
+        return self._project(out, cols)
 
     def _embed(self, tokens: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         return self.embed_token(tokens + cols * self.cfg.num_bins)  # [R, L, H]
@@ -232,11 +220,9 @@ class KVBuffer:
     def __init__(self, model: TrajectoryTransformer, rows: int, capacity: int, device: torch.device):
         cfg = model.cfg
         hd, dtype = cfg.embed_dim // cfg.n_head, model.head.dtype
-        # keys stored transposed, [R, heads, head_dim, capacity], so a filled prefix is a plain GEMM operand
-        self.keys = [torch.empty(rows, cfg.n_head, hd, capacity, device=device, dtype=dtype)
-                     for _ in range(cfg.n_layer)]
-        self.values = [torch.empty(rows, cfg.n_head, capacity, hd, device=device, dtype=dtype)  # [R, heads, cap, hd]
-                       for _ in range(cfg.n_layer)]
+        shape = (rows, cfg.n_head, capacity, hd)  # per block [R, heads, capacity, hd], filled left to right
+        self.keys = [torch.empty(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)]
+        self.values = [torch.empty(shape, device=device, dtype=dtype) for _ in range(cfg.n_layer)]
         self.length = 0  # positions filled
 
     def select(self, rows: torch.Tensor) -> None:
