@@ -17,6 +17,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 import gymnasium as gym
 import numpy as np
@@ -168,6 +169,21 @@ def stream_exactness(model: DecisionTransformer, env_id: str, num_envs: int, ste
     return {"max_action_diff": float((ref - streamed).abs().max()), "envs": num_envs, "steps": steps}
 
 
+class CountedPolicy:
+    """A policy that counts its act() calls: over a rollout, env steps / calls = envs stepped per call."""
+
+    def __init__(self, policy: DTPolicy):
+        self.policy, self.calls = policy, 0
+
+    def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
+        self.policy.reset(targets, slots, episodes)
+
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
+            goal: Optional[np.ndarray] = None) -> np.ndarray:
+        self.calls += 1
+        return self.policy.act(obs, last_reward, slots, goal)
+
+
 def policy_call_profile(model: DecisionTransformer, num_envs: int, calls: int = 200) -> dict:
     """What one DTPolicy.act for num_envs envs costs, all slots stepping: microseconds (CPU time, so a process
     sharing the machine does not count) and the number of PyTorch operators it runs (torch.profiler's
@@ -226,7 +242,8 @@ def main() -> None:
     hf_rate, hf_env_share, hf_steps, _ = hf_blog_loop(hf, env_id, max(2, episodes // 4), target, mean, std,
                                                    model.cfg.return_scale, model.cfg.context_len, seed=0)
     res = rollout(DTPolicy(model, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
-    stream = rollout(DTPolicy(banded, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
+    counted = CountedPolicy(DTPolicy(banded, args.num_envs))
+    stream = rollout(counted, env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
     stream_rate = sum(stream.lengths) / stream.total_seconds
     rate = sum(res.lengths) / res.total_seconds
     model_s = res.total_seconds - res.env_step_seconds  # the policy (model and buffers) and the loop
@@ -256,7 +273,8 @@ def main() -> None:
                            "env_us_per_env_step": 1e6 * stream.env_step_seconds / sum(stream.lengths),
                            "exactness": stream_exactness(banded, env_id, 4 if args.quick else 8,
                                                          100 if args.quick else 300),
-                           "call_profile": policy_call_profile(banded, args.num_envs)},
+                           "call_profile": policy_call_profile(banded, args.num_envs),
+                           "mean_envs_per_call": sum(stream.lengths) / counted.calls},
         "gemm_256_gflops": gemm, "exact_ceiling_env_steps_per_s": ceiling,
         "exact_ceiling_speedup": ceiling / hf_rate,
         "recompute_speedup_vs_hf_loop": rate / hf_rate,
@@ -280,6 +298,10 @@ def main() -> None:
     print(f"one streamed act() for {cp['num_envs']} envs: {cp['cpu_us_per_call']:.0f} us CPU, {cp['aten_ops_per_call']:.0f} "
           f"PyTorch ops ({cp['cpu_us_per_op']:.1f} us each); its {st['model_mflop_per_env_step'] * cp['num_envs']:.0f} MFLOP "
           f"at the GEMM rate: {st['model_mflop_per_env_step'] * cp['num_envs'] / gemm * 1e3:.0f} us")
+    steady = cp["cpu_us_per_call"] / cp["num_envs"]
+    print(f"the rollout's calls step {st['mean_envs_per_call']:.1f} envs on average (the last episodes run with fewer); "
+          f"with all {cp['num_envs']} stepping, {steady:.0f} us of policy per env step against "
+          f"{st['env_us_per_env_step']:.0f} us in env.step: {100 * st['env_us_per_env_step'] / (st['env_us_per_env_step'] + steady):.0f}% in env.step")
     print(f"speedup: recompute {result['recompute_speedup_vs_hf_loop']:.1f}x, stream {st['speedup_vs_hf_loop']:.1f}x"
           f"   peak RSS {result['peak_rss_mb']:.0f} MB")
     print(f"stream vs recomputing its {st['context_len']}-step training window: actions differ by up to "

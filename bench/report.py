@@ -160,6 +160,20 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                 out += ["", f"Per env step the stream spends {st['policy_us_per_env_step']:.0f} us in the policy and "
                         f"the loop{flops}, and {st['env_us_per_env_step']:.0f} us in `env.step` (recomputing the "
                         f"window: {ev['seqrl']['policy_us_per_env_step']:.0f} us in the policy)."]
+            if "call_profile" in st:
+                cp = st["call_profile"]
+                steady = cp["cpu_us_per_call"] / cp["num_envs"]
+                env_us = st["env_us_per_env_step"]
+                out += ["", f"Why the model still takes most of the time: one streamed `act()` for {cp['num_envs']} envs "
+                        f"costs {cp['cpu_us_per_call']:.0f} us of CPU and runs {cp['aten_ops_per_call']:.0f} PyTorch "
+                        f"operators ({cp['cpu_us_per_op']:.1f} us each), while its "
+                        f"{st['model_mflop_per_env_step'] * cp['num_envs']:.0f} MFLOP would take "
+                        f"{st['model_mflop_per_env_step'] * cp['num_envs'] / ev['gemm_256_gflops'] * 1e3:.0f} us at the "
+                        "GEMM rate: a call's cost is per-operator overhead, nearly the same for 1 env as for 16. With "
+                        f"all {cp['num_envs']} envs stepping that is {steady:.0f} us per env step against {env_us:.0f} "
+                        f"us in `env.step`, {100 * env_us / (env_us + steady):.0f}% of the time in the env; over the "
+                        f"whole evaluation the calls step {st['mean_envs_per_call']:.1f} envs on average (the last "
+                        "episodes finish one by one), hence the share in the table."]
         else:
             out += ["", f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
         if "exact_ceiling_speedup" in ev:
