@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
+from threading import Lock
 from pathlib import Path
 
 import numpy as np
@@ -113,14 +114,20 @@ def main() -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     cells = [(d, h, s) for d in args.datasets for h in args.heads for s in args.seeds]
-    with ThreadPoolExecutor(args.jobs) as pool:
-        steps = {"dt": args.steps_dt, "dt-end": args.steps_dt, "dt-band": args.steps_dt, "tt": args.steps_tt}
-        rows = list(pool.map(lambda c: run_one(c[0], c[1], c[2], steps.get(c[1], args.steps_mlp),
-                                               args.episodes, args.target, work), cells))
+    steps = {"dt": args.steps_dt, "dt-end": args.steps_dt, "dt-band": args.steps_dt, "tt": args.steps_tt}
     command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])
-    for r in rows:
-        r["command"] = command
-    merge_rows(args.json, rows)
+    written = Lock()
+
+    def run_and_record(cell: tuple[str, str, int]) -> dict:
+        """One run, merged into the JSON as soon as it ends (a stopped bench keeps the runs it finished)."""
+        row = run_one(cell[0], cell[1], cell[2], steps.get(cell[1], args.steps_mlp), args.episodes, args.target, work)
+        row["command"] = command
+        with written:
+            merge_rows(args.json, [row])
+        return row
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        rows = list(pool.map(run_and_record, cells))
     print(f"{'dataset':<26} {'head':<6} {'steps':>6} {'seeds':>5} {'normalized':>16} {'train min':>9}")
     for d in args.datasets:
         for h in args.heads:
