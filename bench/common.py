@@ -97,9 +97,16 @@ def hf_decision_transformer(obs_dim: int, act_dim: int, max_ep_len: int = 1000, 
 def write_json(path: str | None, payload: dict[str, Any]) -> None:
     if not path:
         return
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(payload, indent=2))
+    write_atomic(Path(path), json.dumps(payload, indent=2))
     print(f"wrote {path}")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write a file whole or not at all: a stop mid-write leaves the previous version."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def merge_rows(path: str | Path, rows: list[dict[str, Any]]) -> None:
@@ -109,5 +116,4 @@ def merge_rows(path: str | Path, rows: list[dict[str, Any]]) -> None:
     key = lambda r: (r["dataset"], r["head"], r["seed"], r["steps"])  # noqa: E731
     merged = {key(r): r for r in old}
     merged.update({key(r): r for r in rows})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"machine": machine(), "rows": sorted(merged.values(), key=key)}, indent=2))
+    write_atomic(path, json.dumps({"machine": machine(), "rows": sorted(merged.values(), key=key)}, indent=2))

@@ -185,10 +185,18 @@ class CountedPolicy:
 
 
 def policy_call_profile(model: DecisionTransformer, num_envs: int, calls: int = 200) -> dict:
-    """What one DTPolicy.act for num_envs envs costs, all slots stepping: microseconds (CPU time, so a process
-    sharing the machine does not count) and the number of PyTorch operators it runs (torch.profiler's
-    top-level aten events), i.e. how much of a call is per-operator overhead rather than arithmetic."""
-    from torch.profiler import ProfilerActivity, profile
+    """What one DTPolicy.act for num_envs envs costs, all slots stepping: wall microseconds (as the rollout
+    times the policy) and the number of PyTorch calls it makes (torch functions and tensor methods,
+    indexing included, as a TorchFunctionMode sees them), i.e. how much of a call is per-operator overhead
+    rather than arithmetic."""
+    from torch.overrides import TorchFunctionMode
+
+    class Count(TorchFunctionMode):
+        calls = 0
+
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            Count.calls += 1
+            return func(*args, **(kwargs or {}))
 
     policy = DTPolicy(model, num_envs)
     policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
@@ -196,16 +204,14 @@ def policy_call_profile(model: DecisionTransformer, num_envs: int, calls: int = 
     obs, reward, slots = g.normal(size=(num_envs, model.spec.obs_dim)), np.ones(num_envs), np.arange(num_envs)
     for _ in range(model.cfg.context_len):  # a full history
         policy.act(obs, reward, slots)
-    t0 = time.process_time()
+    t0 = time.perf_counter()
     for _ in range(calls):
         policy.act(obs, reward, slots)
-    us = 1e6 * (time.process_time() - t0) / calls
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        for _ in range(10):
-            policy.act(obs, reward, slots)
-    ops = sum(1 for e in prof.events() if e.cpu_parent is None and e.name.startswith("aten::")) / 10
-    return {"num_envs": num_envs, "cpu_us_per_call": us, "aten_ops_per_call": ops, "cpu_us_per_op": us / ops}
-
+    us = 1e6 * (time.perf_counter() - t0) / calls
+    with Count():
+        policy.act(obs, reward, slots)
+    return {"num_envs": num_envs, "us_per_call": us, "torch_calls_per_call": Count.calls,
+            "us_per_torch_call": us / Count.calls}
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -241,9 +247,10 @@ def main() -> None:
 
     hf_rate, hf_env_share, hf_steps, _ = hf_blog_loop(hf, env_id, max(2, episodes // 4), target, mean, std,
                                                    model.cfg.return_scale, model.cfg.context_len, seed=0)
-    res = rollout(DTPolicy(model, args.num_envs), env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
-    counted = CountedPolicy(DTPolicy(banded, args.num_envs))
-    stream = rollout(counted, env_id, episodes, target=target, num_envs=args.num_envs, seed=0)
+    n = min(args.num_envs, episodes)  # the envs a rollout of `episodes` runs
+    res = rollout(DTPolicy(model, n), env_id, episodes, target=target, num_envs=n, seed=0)
+    counted = CountedPolicy(DTPolicy(banded, n))
+    stream = rollout(counted, env_id, episodes, target=target, num_envs=n, seed=0)
     stream_rate = sum(stream.lengths) / stream.total_seconds
     rate = sum(res.lengths) / res.total_seconds
     model_s = res.total_seconds - res.env_step_seconds  # the policy (model and buffers) and the loop
@@ -254,7 +261,7 @@ def main() -> None:
     ceiling = 1 / (env_s_per_step + flops / (gemm * 1e9))
     result = {
         "machine": machine(), "command": " ".join(["python", "bench/eval_throughput.py", *sys.argv[1:]]),
-        "env_id": env_id, "model": args.model or "random weights", "num_envs": args.num_envs,
+        "env_id": env_id, "model": args.model or "random weights", "num_envs": n,
         "hf_loop": {"env_steps_per_s": hf_rate, "env_step_share": hf_env_share, "env_steps": hf_steps},
         "seqrl": {"env_steps_per_s": rate, "env_step_share": res.env_step_seconds / res.total_seconds,
                   "env_steps": int(sum(res.lengths)), "mean_return": float(np.mean(res.returns)),
@@ -273,7 +280,8 @@ def main() -> None:
                            "env_us_per_env_step": 1e6 * stream.env_step_seconds / sum(stream.lengths),
                            "exactness": stream_exactness(banded, env_id, 4 if args.quick else 8,
                                                          100 if args.quick else 300),
-                           "call_profile": policy_call_profile(banded, args.num_envs),
+                           "call_profile": policy_call_profile(banded, n),
+                           "call_profile_1_env": policy_call_profile(banded, 1),
                            "mean_envs_per_call": sum(stream.lengths) / counted.calls},
         "gemm_256_gflops": gemm, "exact_ceiling_env_steps_per_s": ceiling,
         "exact_ceiling_speedup": ceiling / hf_rate,
@@ -284,21 +292,22 @@ def main() -> None:
         "fast_path_candidates": fast_path_candidates(model, env_id, 4 if args.quick else 8, 100 if args.quick else 300),
         "peak_rss_mb": peak_rss_mb(),
     }
-    print(f"{'loop':<28} {'env steps/s':>12} {'time in env.step':>17}")
-    print(f"{'HF blog (1 env, no cache)':<28} {hf_rate:>12.0f} {100 * hf_env_share:>16.0f}%")
-    print(f"{f'seqrl ({args.num_envs} envs, batched)':<28} {rate:>12.0f} "
+    print(f"{'loop':<36} {'env steps/s':>12} {'time in env.step':>17}")
+    print(f"{'HF blog (1 env, no cache)':<36} {hf_rate:>12.0f} {100 * hf_env_share:>16.0f}%")
+    print(f"{f'seqrl ({n} envs, batched)':<36} {rate:>12.0f} "
           f"{100 * result['seqrl']['env_step_share']:>16.0f}%")
     st = result["seqrl_streamed"]
-    print(f"{f'seqrl ({args.num_envs} envs, banded, KV stream)':<28} {stream_rate:>12.0f} "
+    print(f"{f'seqrl ({n} envs, banded, KV stream)':<36} {stream_rate:>12.0f} "
           f"{100 * st['env_step_share']:>16.0f}%")
     print(f"per env step: policy and loop {st['policy_us_per_env_step']:.0f} us, env.step {st['env_us_per_env_step']:.0f} us, "
           f"{st['model_mflop_per_env_step']:.1f} MFLOP (stream); policy and loop "
           f"{result['seqrl']['policy_us_per_env_step']:.0f} us (recompute)")
-    cp = st["call_profile"]
-    print(f"one streamed act() for {cp['num_envs']} envs: {cp['cpu_us_per_call']:.0f} us CPU, {cp['aten_ops_per_call']:.0f} "
-          f"PyTorch ops ({cp['cpu_us_per_op']:.1f} us each); its {st['model_mflop_per_env_step'] * cp['num_envs']:.0f} MFLOP "
-          f"at the GEMM rate: {st['model_mflop_per_env_step'] * cp['num_envs'] / gemm * 1e3:.0f} us")
-    steady = cp["cpu_us_per_call"] / cp["num_envs"]
+    cp, one = st["call_profile"], st["call_profile_1_env"]
+    print(f"one streamed act() for {cp['num_envs']} envs: {cp['us_per_call']:.0f} us, {cp['torch_calls_per_call']} "
+          f"PyTorch calls ({cp['us_per_torch_call']:.1f} us each; for 1 env: {one['us_per_call']:.0f} us); its "
+          f"{st['model_mflop_per_env_step'] * cp['num_envs']:.0f} MFLOP at the GEMM rate: "
+          f"{st['model_mflop_per_env_step'] * cp['num_envs'] / gemm * 1e3:.0f} us")
+    steady = cp["us_per_call"] / cp["num_envs"]
     print(f"the rollout's calls step {st['mean_envs_per_call']:.1f} envs on average (the last episodes run with fewer); "
           f"with all {cp['num_envs']} stepping, {steady:.0f} us of policy per env step against "
           f"{st['env_us_per_env_step']:.0f} us in env.step: {100 * st['env_us_per_env_step'] / (st['env_us_per_env_step'] + steady):.0f}% in env.step")

@@ -55,32 +55,34 @@ def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: i
         return out
 
     model.cached_logits = timed_forward
-    opts = {"beam_width": beam, "horizon": horizon, "plan_context": context}
-    cached = TTPolicy(model, 1, use_cache=True, **opts)
-    cached.reset(np.zeros(1), np.arange(1), np.arange(1))
-    reward, times, same = np.zeros(1), {True: [], False: []}, True
-    for i in range(context + steps):
-        timed = i >= context
-        if timed:
-            uncached = TTPolicy(model, 1, use_cache=False, **opts)
-            for name in ("context", "prev_obs", "prev_action", "t", "rngs"):
-                setattr(uncached, name, copy.deepcopy(getattr(cached, name)))
+    try:
+        opts = {"beam_width": beam, "horizon": horizon, "plan_context": context}
+        cached = TTPolicy(model, 1, use_cache=True, **opts)
+        cached.reset(np.zeros(1), np.arange(1), np.arange(1))
+        reward, times, same = np.zeros(1), {True: [], False: []}, True
+        for i in range(context + steps):
+            timed = i >= context
+            if timed:
+                uncached = TTPolicy(model, 1, use_cache=False, **opts)
+                for name in ("context", "prev_obs", "prev_action", "t", "rngs"):
+                    setattr(uncached, name, copy.deepcopy(getattr(cached, name)))
+                t0 = time.perf_counter()
+                slow = uncached.act(obs[None].astype(np.float32), reward, np.arange(1))
+                times[False].append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            slow = uncached.act(obs[None].astype(np.float32), reward, np.arange(1))
-            times[False].append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        action = cached.act(obs[None].astype(np.float32), reward, np.arange(1))
-        if timed:
-            times[True].append(time.perf_counter() - t0)
-            same &= bool(np.array_equal(action, slow))
-        obs, r, term, trunc, _ = env.step(action[0])
-        reward = np.array([r])
-        if term or trunc:
-            raise SystemExit("bench: the episode ended during warm-up; use another --model or fewer --steps")
-        if i == context - 1:  # the timed steps start: count their cached forwards only
-            spent.update(window=0.0, token=0.0)
-    del model.cached_logits
-    share = spent["window"] / sum(times[True])
+            action = cached.act(obs[None].astype(np.float32), reward, np.arange(1))
+            if timed:
+                times[True].append(time.perf_counter() - t0)
+                same &= bool(np.array_equal(action, slow))
+            obs, r, term, trunc, _ = env.step(action[0])
+            reward = np.array([r])
+            if term or trunc:
+                raise SystemExit("bench: the episode ended during warm-up; use another --model or fewer --steps")
+            if i == context - 1:  # the timed steps start: count their cached forwards only
+                spent.update(window=0.0, token=0.0)
+    finally:
+        del model.cached_logits  # the class's method again
+    share = spent["window"] / sum(times[True])  # a ratio of totals over the timed steps (the table's ms are medians)
     return 1000 * float(np.median(times[True])), 1000 * float(np.median(times[False])), same, share
 
 

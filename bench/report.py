@@ -97,8 +97,8 @@ def plan_section(plan: dict) -> list[str]:
         out += ["", f"Where the plan outgrows the window ({w} transitions of {d} tokens), the paper's crop moves it "
                 "by a whole transition once per imagined transition, and then every token's position and visible "
                 "set change: any exact cache recomputes the window there, for every beam. Per transition the "
-                f"uncached path runs {d} window forwards and the cached one at least one, so the gain stays below "
-                f"{d}x even if its one-token steps were free. Those steps are not free: at one query per beam they "
+                f"uncached path runs {d} window forwards and the cached one at least one, so the gain is about "
+                f"{d}x at most, even if its one-token steps were free. Those steps are not free: at one query per beam they "
                 "read every cached key and value of every block, and run the small per-token GEMMs, the rest of "
                 "the cached time in the table. Where the window never moves (the last row, the setting "
                 "`bench/quality.py` plans with), they are nearly the whole cost: only the prefix is a window forward."]
@@ -160,20 +160,20 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                 out += ["", f"Per env step the stream spends {st['policy_us_per_env_step']:.0f} us in the policy and "
                         f"the loop{flops}, and {st['env_us_per_env_step']:.0f} us in `env.step` (recomputing the "
                         f"window: {ev['seqrl']['policy_us_per_env_step']:.0f} us in the policy)."]
-            if "call_profile" in st:
-                cp = st["call_profile"]
-                steady = cp["cpu_us_per_call"] / cp["num_envs"]
+            if "call_profile_1_env" in st:
+                cp, one = st["call_profile"], st["call_profile_1_env"]
+                steady = cp["us_per_call"] / cp["num_envs"]
                 env_us = st["env_us_per_env_step"]
-                out += ["", f"Why the model still takes most of the time: one streamed `act()` for {cp['num_envs']} envs "
-                        f"costs {cp['cpu_us_per_call']:.0f} us of CPU and runs {cp['aten_ops_per_call']:.0f} PyTorch "
-                        f"operators ({cp['cpu_us_per_op']:.1f} us each), while its "
+                out += ["", f"Where the policy's time goes: one streamed `act()` for {cp['num_envs']} envs takes "
+                        f"{cp['us_per_call']:.0f} us and makes {cp['torch_calls_per_call']} PyTorch calls (functions "
+                        f"and tensor methods, indexing included: {cp['us_per_torch_call']:.1f} us each), while its "
                         f"{st['model_mflop_per_env_step'] * cp['num_envs']:.0f} MFLOP would take "
                         f"{st['model_mflop_per_env_step'] * cp['num_envs'] / ev['gemm_256_gflops'] * 1e3:.0f} us at the "
-                        "GEMM rate: a call's cost is per-operator overhead, nearly the same for 1 env as for 16. With "
-                        f"all {cp['num_envs']} envs stepping that is {steady:.0f} us per env step against {env_us:.0f} "
-                        f"us in `env.step`, {100 * env_us / (env_us + steady):.0f}% of the time in the env; over the "
-                        f"whole evaluation the calls step {st['mean_envs_per_call']:.1f} envs on average (the last "
-                        "episodes finish one by one), hence the share in the table."]
+                        f"GEMM rate; for 1 env the call takes {one['us_per_call']:.0f} us. So a call costs mostly "
+                        f"per-call overhead. With all {cp['num_envs']} envs stepping that is {steady:.0f} us per "
+                        f"env step against {env_us:.0f} us in `env.step`: {100 * env_us / (env_us + steady):.0f}% of "
+                        f"the time in the env. Over the whole evaluation the calls step {st['mean_envs_per_call']:.1f} "
+                        "envs on average, because the last episodes finish one by one, hence the share in the table."]
         else:
             out += ["", f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
         if "exact_ceiling_speedup" in ev:

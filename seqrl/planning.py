@@ -13,7 +13,7 @@ put and recomputes the window in one batched pass when it moves, so the cached p
 what the uncached one (`use_cache=False`: the full GPT-2 forward over the whole window every token)
 computes. With the paper's window (W = 5 transitions) the window moves once per imagined transition, and an exact
 cache must then recompute it: per transition the uncached path runs D window forwards, the cached one a
-window forward and D - 1 one-token steps, so the cache gains less than D (16 for Hopper).
+window forward and D - 1 one-token steps, so the cache gains about D (16 for Hopper) at most.
 """
 
 from __future__ import annotations

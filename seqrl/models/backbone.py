@@ -77,7 +77,8 @@ def causal_mask(attention_mask: torch.Tensor, band: Optional[int] = None) -> tor
 
 
 def _linear(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """transformers' Conv1D (x @ weight + bias, weight [in, out]) as one addmm, without a module call."""
+    """transformers' Conv1D (x @ weight + bias, weight [in, out]) as one addmm, without a module call
+    (so module hooks do not run, and a layer swapped for nn.Linear, weight [out, in], would not fit)."""
     return torch.addmm(conv.bias, x.reshape(-1, x.shape[-1]), conv.weight).view(*x.shape[:-1], -1)
 
 
@@ -129,7 +130,7 @@ def gpt2_forward(
     gpt: GPT2Model,
     x: torch.Tensor,  # [B, L, H] embedded tokens, position embedding added
     allowed: torch.Tensor,  # [B, 1, L, L] bool, True = may attend (causal_mask() or a head's own)
-    queries: Optional[torch.Tensor] = None,  # [Lq] int64 positions whose outputs are wanted (default: all)
+    queries: Optional[torch.Tensor | slice] = None,  # [Lq] int64 positions (or a slice) whose outputs are wanted
 ) -> torch.Tensor:
     """The transformers GPT-2 stack's computation over its own weights.  -> [B, Lq, H] after ln_f.
 
