@@ -104,13 +104,32 @@ class DecisionTransformer(nn.Module):
     ) -> torch.Tensor:
         """Embedded tokens R_1, s_1, a_1, R_2, ... with GPT-2's position bias.  -> [B, 3K, H]"""
         b, k = timesteps.shape
-        s = (observations - self.state_mean) / self.state_std
-        r = (returns_to_go / self.cfg.return_scale).unsqueeze(-1)
-        a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.units.to_unit(actions))
+        r, s, a = self._embedded(observations, actions, returns_to_go)  # each [B, K, H]
         time = self.embed_timestep(timesteps.clamp(0, self.spec.max_ep_len - 1))
-        tokens = torch.stack([self.embed_return(r) + time, self.embed_state(s) + time, a + time], dim=2)  # [B, K, 3, H]
+        tokens = torch.stack([r + time, s + time, a + time], dim=2)  # [B, K, 3, H]
         # order lives in the mask and the timestep embedding: every token takes GPT-2's position 0 (a bias)
         return self.embed_ln(tokens.reshape(b, 3 * k, -1)) + self.gpt.wpe.weight[0]
+
+    def step_tokens(
+        self,
+        prev_actions: torch.Tensor,  # [M, act_dim] raw (or [M] int64): a_{t-1}
+        observations: torch.Tensor,  # [M, obs_dim] raw: s_t
+        returns_to_go: torch.Tensor,  # [M] raw: R_t
+        timesteps: torch.Tensor,  # [M] int64: t
+    ) -> torch.Tensor:
+        """The tokens a_{t-1}, R_t, s_t exactly as tokens() embeds them in a window.  -> [M, 3, H]"""
+        r, s, a = self._embedded(observations, prev_actions, returns_to_go)  # each [M, H]
+        time = self.embed_timestep(torch.stack([timesteps - 1, timesteps], 1).clamp(0, self.spec.max_ep_len - 1))
+        tokens = torch.stack([a + time[:, 0], r + time[:, 1], s + time[:, 1]], dim=1)
+        return self.embed_ln(tokens) + self.gpt.wpe.weight[0]
+
+    def _embedded(self, observations: torch.Tensor, actions: torch.Tensor,
+                  returns_to_go: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Return, state and action embeddings before the timestep: [..., H] each for inputs [..., dim]."""
+        s = self.embed_state((observations - self.state_mean) / self.state_std)
+        r = self.embed_return((returns_to_go / self.cfg.return_scale).unsqueeze(-1))
+        a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.units.to_unit(actions))
+        return r, s, a
 
     def hidden_states(
         self,
@@ -171,15 +190,15 @@ class DecisionTransformer(nn.Module):
         self,
         cache: SlidingCache,  # from new_cache(); updated in place
         rows: Optional[np.ndarray],  # [M] int64 cache rows (None: all, in order)
-        observations: torch.Tensor,  # [M, 2, obs_dim]: the previous step and this one
-        actions: torch.Tensor,  # [M, 2, act_dim] (or [M, 2]): the previous step's action (slot 1 unused)
-        returns_to_go: torch.Tensor,  # [M, 2]
-        timesteps: torch.Tensor,  # [M, 2]
-        attention_mask: torch.Tensor,  # [M, 2]: 0 for the previous step at an episode's first step
+        prev_actions: torch.Tensor,  # [M, act_dim] raw (or [M] int64): the previous step's action
+        observations: torch.Tensor,  # [M, obs_dim] raw
+        returns_to_go: torch.Tensor,  # [M] raw
+        timesteps: torch.Tensor,  # [M] int64
+        first: torch.Tensor,  # [M] bool: an episode's first step (no previous action)
     ) -> torch.Tensor:
         """act() for a banded model, streamed: feeds a_{t-1}, R_t, s_t through the cache.  -> [M, act_dim] or [M]"""
-        new = self.tokens(observations, actions, returns_to_go, timesteps)[:, 2:5]  # [M, 3, H]: a_{t-1}, R_t, s_t
-        valid = attention_mask.bool()[:, [0, 1, 1]]
+        new = self.step_tokens(prev_actions, observations, returns_to_go, timesteps)  # [M, 3, H]
+        valid = torch.stack([~first, torch.ones_like(first), torch.ones_like(first)], 1)  # [M, 3]
         return self.env_action(gpt2_stream(self.gpt, new, valid, cache, rows))
 
     def new_cache(self, batch: int) -> SlidingCache:
@@ -194,7 +213,7 @@ class DTPolicy:
 
     Every act() recomputes the K-step window (exactly the computation the model was trained on); a
     model trained with an attention band instead streams its tokens through a key/value cache (as
-    exact, and each token computed once), keeping only the previous step here.
+    exact, and each token computed once), keeping only the previous action here.
     The target starts at the commanded return and drops by each reward received.
     """
 
@@ -202,20 +221,26 @@ class DTPolicy:
         self.model = model.eval()
         self.n = num_envs
         self.cache = model.new_cache(num_envs) if model.band is not None else None
-        spec, k = model.spec, (model.cfg.context_len if self.cache is None else 2)
-        self.obs = torch.zeros(num_envs, k, spec.obs_dim)
+        # the window (recompute) or, when streaming, only the previous step's action (k = 1)
+        spec, k = model.spec, (model.cfg.context_len if self.cache is None else 1)
         self.actions = torch.zeros((num_envs, k), dtype=torch.int64) if spec.discrete else torch.zeros(
             num_envs, k, spec.act_dim)
-        self.rtg = torch.zeros(num_envs, k)
-        self.timesteps = torch.zeros(num_envs, k, dtype=torch.int64)
-        self.mask = torch.zeros(num_envs, k, dtype=torch.int64)
+        if self.cache is None:
+            self.obs = torch.zeros(num_envs, k, spec.obs_dim)
+            self.rtg = torch.zeros(num_envs, k)
+            self.timesteps = torch.zeros(num_envs, k, dtype=torch.int64)
+            self.mask = torch.zeros(num_envs, k, dtype=torch.int64)
         self.t = np.zeros(num_envs, dtype=np.int64)
         self.target = torch.zeros(num_envs, dtype=torch.float64)
+
+    def windows(self) -> tuple[torch.Tensor, ...]:
+        """The buffers the window path keeps: obs, actions, rtg, timesteps, mask (none when streaming)."""
+        return () if self.cache is not None else (self.obs, self.actions, self.rtg, self.timesteps, self.mask)
 
     def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
         """Start new episodes in `slots` ([M] indices) with commanded returns `targets` ([M])."""
         slots = torch.as_tensor(slots)
-        for buf in (self.obs, self.actions, self.rtg, self.timesteps, self.mask):
+        for buf in (*self.windows(), self.actions):
             buf[slots] = 0
         self.t[slots.numpy()] = 0
         if self.cache is not None:
@@ -231,19 +256,22 @@ class DTPolicy:
         first = torch.as_tensor(self.t[slots] == 0)
         reward = torch.as_tensor(last_reward, dtype=torch.float64)
         self.target[s] = torch.where(first, self.target[s], self.target[s] - reward)
-        for buf in (self.obs, self.actions, self.rtg, self.timesteps, self.mask):
-            buf[s] = torch.roll(buf[s], -1, dims=1)
-        self.obs[s, -1] = torch.as_tensor(obs, dtype=torch.float32)
-        self.actions[s, -1] = 0
-        self.rtg[s, -1] = self.target[s].float()
-        self.timesteps[s, -1] = torch.as_tensor(self.t[slots])
-        self.mask[s, -1] = 1
         dev = self.model.state_mean.device  # buffers live on the CPU; the model may not
-        window = [b[s].to(dev) for b in (self.obs, self.actions, self.rtg, self.timesteps, self.mask)]
-        if self.cache is None:
-            action = self.model.act(*window).cpu()
-        else:
-            action = self.model.act_streaming(self.cache, None if every else slots, *window).cpu()
-        self.actions[s, -1] = action.to(self.actions.dtype)
+        obs = torch.as_tensor(obs, dtype=torch.float32)
+        if self.cache is not None:  # only the new tokens: a_{t-1}, R_t, s_t
+            inputs = (self.actions[s, 0], obs, self.target[s].float(), torch.as_tensor(self.t[slots]), first)
+            action = self.model.act_streaming(self.cache, None if every else slots,
+                                              *(x.to(dev) for x in inputs)).cpu()
+            self.actions[s, 0] = action.to(self.actions.dtype)
+        else:  # the last K steps, shifted by one
+            for buf in self.windows():
+                buf[s] = torch.roll(buf[s], -1, dims=1)
+            self.obs[s, -1] = obs
+            self.actions[s, -1] = 0
+            self.rtg[s, -1] = self.target[s].float()
+            self.timesteps[s, -1] = torch.as_tensor(self.t[slots])
+            self.mask[s, -1] = 1
+            action = self.model.act(*(b[s].to(dev) for b in self.windows())).cpu()
+            self.actions[s, -1] = action.to(self.actions.dtype)
         self.t[slots] += 1
         return action.numpy()
