@@ -223,3 +223,37 @@ def test_banded_policy_streams_exactly_what_the_training_window_computes(synthet
     assert worst < 1e-5
     if weights == "sharp":  # the check can tell a wrong reach apart
         assert short > 1e-3
+
+
+def test_banded_policy_streams_discrete_actions_as_the_window_does():
+    """A discrete-action banded DT: the stream embeds the previous action's int like the window does."""
+    from seqrl.data.episodes import Episodes
+
+    rng = np.random.default_rng(1)
+    data = Episodes([make_episode(12, discrete=4, rng=rng) for _ in range(3)], {"action_space": {"type": "Discrete", "n": 4}})
+    model = banded_model(data)
+    with torch.no_grad():  # no random biases or LayerNorm gains drowning the inputs: the greedy action moves
+        for name, p in model.named_parameters():
+            if name.endswith("bias") or "ln" in name:
+                p.fill_(1.0 if "ln" in name and name.endswith("weight") else 0.0)
+    k, steps = BANDED.context_len, 14
+    obs = rng.normal(scale=5.0, size=(steps, 2, 3)).astype(np.float32)
+    policy = DTPolicy(model, 2)
+    policy.reset(np.array([10.0, 20.0]), np.arange(2))
+    taken = []
+    for t in range(steps):
+        taken.append(policy.act(obs[t], np.full(2, 0.5), np.arange(2)))
+    taken = np.stack(taken, 1)  # [2, steps]
+    for t in range(steps):
+        lo, pad = max(0, t - k + 1), max(0, k - 1 - t)
+        o = torch.zeros(2, k, 3)
+        a = torch.zeros(2, k, dtype=torch.int64)
+        o[:, pad:] = torch.from_numpy(obs[lo:t + 1].transpose(1, 0, 2))
+        a[:, pad:-1] = torch.from_numpy(taken[:, lo:t])
+        r = torch.zeros(2, k)
+        r[:, pad:] = torch.tensor([[10.0], [20.0]]) - 0.5 * torch.arange(lo, t + 1)
+        ts = torch.zeros(2, k, dtype=torch.int64)
+        ts[:, pad:] = torch.arange(lo, t + 1)
+        mask = (torch.arange(k) >= pad).long().expand(2, k)
+        assert model.act(o, a, r, ts, mask).tolist() == taken[:, t].tolist()
+    assert len(np.unique(taken)) > 1  # the actions depend on the inputs: the check has power
