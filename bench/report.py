@@ -30,7 +30,7 @@ HEAD_LABELS = {
     "dt": "seqrl DT (windows start at the drawn step: the default)", "dt-end": "seqrl DT, `--window-anchor end` (earlier forward)",
     "dt-gpt2model": "seqrl DT, earlier forward (transformers GPT2Model's, torch dropout)",
     "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
-    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; earlier forward)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
+    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; seed 0 trained with the earlier forward)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
     "bc10": "seqrl 10%BC",
     "dt-band": "seqrl DT, `--attention-band 20 --context-len 60 --batch-size 22` (evaluated by KV stream)",
 }
