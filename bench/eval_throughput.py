@@ -213,6 +213,7 @@ def policy_call_profile(model: DecisionTransformer, num_envs: int, calls: int = 
     return {"num_envs": num_envs, "us_per_call": us, "torch_calls_per_call": Count.calls,
             "us_per_torch_call": us / Count.calls}
 
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a trained seqrl DT on Hopper-v5 (default: random weights)")

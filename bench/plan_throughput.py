@@ -45,13 +45,14 @@ def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: i
 
     env = gym.make("Hopper-v5")
     obs, _ = env.reset(seed=0)
-    spent = {"window": 0.0, "token": 0.0}  # cached path: forwards over a whole (moved) window vs one new token
+    window_s = [0.0]  # cached path: time in forwards over a whole window (more than the one new token)
     forward = model.cached_logits
 
     def timed_forward(tokens, *args):
         t0 = time.perf_counter()
         out = forward(tokens, *args)
-        spent["window" if tokens.shape[1] > 1 else "token"] += time.perf_counter() - t0
+        if tokens.shape[1] > 1:
+            window_s[0] += time.perf_counter() - t0
         return out
 
     model.cached_logits = timed_forward
@@ -79,10 +80,10 @@ def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: i
             if term or trunc:
                 raise SystemExit("bench: the episode ended during warm-up; use another --model or fewer --steps")
             if i == context - 1:  # the timed steps start: count their cached forwards only
-                spent.update(window=0.0, token=0.0)
+                window_s[0] = 0.0
     finally:
         del model.cached_logits  # the class's method again
-    share = spent["window"] / sum(times[True])  # a ratio of totals over the timed steps (the table's ms are medians)
+    share = window_s[0] / sum(times[True])  # a ratio of totals over the timed steps (the table's ms are medians)
     return 1000 * float(np.median(times[True])), 1000 * float(np.median(times[False])), same, share
 
 

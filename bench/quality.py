@@ -17,8 +17,8 @@ import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from threading import Lock
 from pathlib import Path
+from threading import Lock
 
 import numpy as np
 

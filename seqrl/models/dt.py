@@ -233,14 +233,15 @@ class DTPolicy:
         self.t = np.zeros(num_envs, dtype=np.int64)
         self.target = torch.zeros(num_envs, dtype=torch.float64)
 
-    def windows(self) -> tuple[torch.Tensor, ...]:
-        """The buffers the window path keeps: obs, actions, rtg, timesteps, mask (none when streaming)."""
-        return () if self.cache is not None else (self.obs, self.actions, self.rtg, self.timesteps, self.mask)
+    def buffers(self) -> tuple[torch.Tensor, ...]:
+        """The per-slot state: the window's obs, actions, rtg, timesteps, mask, or when streaming the actions only."""
+        return (self.actions,) if self.cache is not None else (self.obs, self.actions, self.rtg, self.timesteps,
+                                                                self.mask)
 
     def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
         """Start new episodes in `slots` ([M] indices) with commanded returns `targets` ([M])."""
         slots = torch.as_tensor(slots)
-        for buf in (*self.windows(), self.actions):
+        for buf in self.buffers():
             buf[slots] = 0
         self.t[slots.numpy()] = 0
         if self.cache is not None:
@@ -264,14 +265,14 @@ class DTPolicy:
                                               *(x.to(dev) for x in inputs)).cpu()
             self.actions[s, 0] = action.to(self.actions.dtype)
         else:  # the last K steps, shifted by one
-            for buf in self.windows():
+            for buf in self.buffers():
                 buf[s] = torch.roll(buf[s], -1, dims=1)
             self.obs[s, -1] = obs
             self.actions[s, -1] = 0
             self.rtg[s, -1] = self.target[s].float()
             self.timesteps[s, -1] = torch.as_tensor(self.t[slots])
             self.mask[s, -1] = 1
-            action = self.model.act(*(b[s].to(dev) for b in self.windows())).cpu()
+            action = self.model.act(*(b[s].to(dev) for b in self.buffers())).cpu()
             self.actions[s, -1] = action.to(self.actions.dtype)
         self.t[slots] += 1
         return action.numpy()
