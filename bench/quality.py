@@ -3,8 +3,9 @@
 For each dataset x head x seed: `seqrl train` for a fixed step budget, then `seqrl eval` of the last model,
 10 episodes at the paper's target (3600 for Hopper). Training also evaluates every steps/5 steps (10
 episodes, other episode seeds): the best of those is the "best checkpoint" figure, picked on its own
-episodes, so it is optimistic. Writes bench/results/quality.json (merged with earlier
-runs of other datasets/heads) and prints normalized score mean +/- std over seeds and the wall times.
+episodes, so it is optimistic. Writes bench/results/quality.json (merged with earlier runs of other
+datasets/heads) and prints normalized score mean +/- std over seeds, the wall time of each training and
+its CPU time, which other runs sharing the cores do not inflate.
 
     python bench/quality.py --datasets hopper-medium-replay-v5 --heads dt rvs-r bc bc10 --seeds 0 --jobs 2
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -45,6 +47,19 @@ EVAL = {  # head -> extra seqrl eval options
 }
 
 
+def run_logged(command: list[str], log: Path) -> float:
+    """Run a seqrl command with its output in `log`; its CPU seconds (user + system), which, unlike the wall
+    time, do not grow when other runs share the cores. Exits with the log's last line if it fails."""
+    with open(log, "w") as f:
+        proc = subprocess.Popen(command, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+        _, status, usage = os.wait4(proc.pid, 0)  # reaps the child, with its own resource usage
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        last = (log.read_text().strip().splitlines() or ["(no output)"])[-1]
+        raise SystemExit(f"quality.py: seqrl {command[3]} exited {proc.returncode} ({log}): {last}")
+    return usage.ru_utime + usage.ru_stime
+
+
 def logged_train_seconds(metrics: Path) -> float:
     """Training wall time of a finished run from its metrics.jsonl (steps between log lines / steps_per_s)."""
     total, prev = 0.0, 0
@@ -74,23 +89,25 @@ def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, targe
     # "best checkpoint" column; TT's beam search makes them too slow at this budget
     periodic = [] if head == "tt" else ["--eval-every", every, "--eval-episodes", str(episodes),
                                         "--eval-target", str(target)]
+    train_cpu = None
     if not (out / "checkpoints" / f"step-{steps}").is_dir():
-        subprocess.run([*seqrl, "train", "--dataset", str(dataset_path(dataset)), "--out", str(out), "--seed",
-                        str(seed), "--steps", str(steps), "--threads", "1", "--log-every", "1000",
-                        "--checkpoint-every", every, "--resume", *periodic, *HEADS[head]],
-                       check=True, capture_output=True, text=True, cwd=ROOT)
+        out.mkdir(parents=True, exist_ok=True)
+        train_cpu = run_logged([*seqrl, "train", "--dataset", str(dataset_path(dataset)), "--out", str(out), "--seed",
+                                str(seed), "--steps", str(steps), "--threads", "1", "--log-every", "1000",
+                                "--checkpoint-every", every, "--resume", *periodic, *HEADS[head]], out / "train.log")
     train_s = time.perf_counter() - t0
     if train_s < 60:  # trained earlier (same options, e.g. by hand with `seqrl train`): time it from its log
-        train_s = logged_train_seconds(out / "metrics.jsonl")
+        train_s, train_cpu = logged_train_seconds(out / "metrics.jsonl"), None
     t0 = time.perf_counter()
-    subprocess.run([*seqrl, "eval", str(out), "--target", str(target), "--episodes", str(episodes), "--seed", "0",
-                    "--threads", "1", "--json", str(out / "bench-eval.json"), *EVAL.get(head, [])],
-                   check=True, capture_output=True, text=True, cwd=ROOT)
+    run_logged([*seqrl, "eval", str(out), "--target", str(target), "--episodes", str(episodes), "--seed", "0",
+                "--threads", "1", "--json", str(out / "bench-eval.json"), *EVAL.get(head, [])], out / "eval.log")
     (res,) = json.loads((out / "bench-eval.json").read_text())
     row = {"dataset": dataset, "head": head, "seed": seed, "steps": steps, "target": target,
            "mean_return": res["mean_return"], "std_return": res["std_return"],
            "normalized_score": res["normalized_score"], "episodes": episodes,
            "train_seconds": train_s, "eval_seconds": time.perf_counter() - t0}
+    if train_cpu is not None:
+        row["train_cpu_seconds"] = train_cpu
     best = best_periodic(out / "metrics.jsonl")
     if best:
         row["best_normalized_score"], row["best_step"], row["periodic_evals"] = best
@@ -128,13 +145,15 @@ def main() -> None:
 
     with ThreadPoolExecutor(args.jobs) as pool:
         rows = list(pool.map(run_and_record, cells))
-    print(f"{'dataset':<26} {'head':<6} {'steps':>6} {'seeds':>5} {'normalized':>16} {'train min':>9}")
+    print(f"{'dataset':<26} {'head':<6} {'steps':>6} {'seeds':>5} {'normalized':>16} {'train min':>9} {'CPU min':>7}")
     for d in args.datasets:
         for h in args.heads:
             cell = [r for r in rows if r["dataset"] == d and r["head"] == h]
             ns = np.array([r["normalized_score"] for r in cell])
+            cpu = [r["train_cpu_seconds"] for r in cell if "train_cpu_seconds" in r]
             print(f"{d:<26} {h:<6} {cell[0]['steps']:>6} {len(cell):>5} {ns.mean():>9.1f} +/- {ns.std():>4.1f} "
-                  f"{np.mean([r['train_seconds'] for r in cell]) / 60:>9.1f}")
+                  f"{np.mean([r['train_seconds'] for r in cell]) / 60:>9.1f} "
+                  f"{np.mean(cpu) / 60 if cpu else float('nan'):>7.1f}")
     print(f"wrote {args.json}")
 
 

@@ -30,7 +30,7 @@ HEAD_LABELS = {
     "dt": "seqrl DT (windows start at the drawn step: the default)", "dt-end": "seqrl DT, `--window-anchor end` (earlier forward)",
     "dt-gpt2model": "seqrl DT, earlier forward (transformers GPT2Model's, torch dropout)",
     "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
-    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; seed 0 trained with the earlier forward)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
+    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; medium-replay seed 0 trained with the earlier forward)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
     "bc10": "seqrl 10%BC",
     "dt-band": "seqrl DT, `--attention-band 20 --context-len 60 --batch-size 22` (evaluated by KV stream)",
 }
@@ -50,11 +50,21 @@ def display_command(command: str) -> str:
     return " ".join(out)
 
 
+def train_minutes(cell: list[dict]) -> str:
+    """Mean wall minutes of a cell's trainings, with their CPU minutes where recorded (runs sharing the
+    cores take longer by the wall clock, not by the CPU)."""
+    wall = f"{np.mean([r['train_seconds'] for r in cell]) / 60:.1f}"
+    cpu = [r["train_cpu_seconds"] for r in cell if "train_cpu_seconds" in r]
+    return wall if not cpu else wall + f" ({np.mean(cpu) / 60:.1f} CPU" + (
+        f", {len(cpu)} of {len(cell)} seeds)" if len(cpu) < len(cell) else ")")
+
+
 def quality_section(q: dict) -> list[str]:
     commands = sorted({display_command(r["command"]) for r in q["rows"]})
     out = ["### Quality: Hopper-v5 shared datasets", "",
            f"({fmt_machine(q['machine'])}) Normalized score (D4RL hopper references) of the last model, 10 episodes "
-           "at target 3600, mean +/- std over seeds; wall time of one training run on one thread. Produced by:", "",
+           "at target 3600, mean +/- std over seeds; wall time of one training run on one thread (with its CPU "
+           "time where recorded: several runs shared the 2 cores, which stretches the wall time). Produced by:", "",
            *[f"    {c}" for c in commands], "",
            "| dataset | head | steps | seeds | normalized score | per seed | mean return | best checkpoint | "
            "train min |", "|---|---|---|---|---|---|---|---|---|"]
@@ -69,7 +79,7 @@ def quality_section(q: dict) -> list[str]:
         out.append(f"| {key[0]} | {HEAD_LABELS.get(key[1], key[1])} | {key[2]} | "
                    f"{', '.join(str(r['seed']) for r in cell)} | "
                    f"{ns.mean():.1f} +/- {ns.std():.1f} | {', '.join(f'{x:.1f}' for x in ns)} | "
-                   f"{ret.mean():.0f} | {best_text} | {np.mean([r['train_seconds'] for r in cell]) / 60:.1f} |")
+                   f"{ret.mean():.0f} | {best_text} | {train_minutes(cell)} |")
     return out + ["", "Best checkpoint: the highest of the periodic evaluations during training (every steps/5 "
                   "steps, 10 episodes on other episode seeds than the final evaluation), mean over the seeds "
                   "that have them; picked on its own episodes, so optimistic. Runs from before these "
