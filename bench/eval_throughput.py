@@ -117,7 +117,7 @@ def policy_history(model: DecisionTransformer, env_id: str, num_envs: int, steps
     for _ in range(steps):
         action = policy.act(obs, reward, slots)
         o.append(torch.as_tensor(obs, dtype=torch.float32))
-        r.append(policy.target.float())  # R_t, as the policy fed it (it drops at the next act)
+        r.append(torch.from_numpy(policy.target).float())  # R_t, as the policy fed it (it drops at the next act)
         a.append(torch.as_tensor(action, dtype=torch.float32))
         out = [e.step(x) for e, x in zip(envs, action)]
         obs, reward = np.stack([x[0] for x in out]), np.array([x[1] for x in out])

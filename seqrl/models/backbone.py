@@ -90,13 +90,15 @@ def _norm(ln: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
 def _qkv(attn: nn.Module, y: torch.Tensor, queries: Optional[torch.Tensor | slice]) -> tuple[torch.Tensor, ...]:
     """Heads-shaped queries (at `queries` only, if given), keys and values of ln_1's output y [B, L, H]."""
     b, n, h = y.shape
+    heads, hd = attn.num_heads, attn.head_dim
     weight, bias = attn.c_attn.weight, attn.c_attn.bias  # Conv1D: y @ weight + bias, weight [H, 3H]
-    if queries is None:
-        q, k, v = _linear(attn.c_attn, y).split(h, dim=2)
-    else:  # keys/values for every token, queries (and all that follows) for the wanted ones
-        k, v = torch.addmm(bias[h:], y.reshape(-1, h), weight[:, h:]).view(b, n, 2 * h).split(h, dim=2)
-        q = torch.addmm(bias[:h], y[:, queries].reshape(-1, h), weight[:, :h]).view(b, -1, h)
-    return tuple(t.view(b, t.shape[1], attn.num_heads, attn.head_dim).transpose(1, 2) for t in (q, k, v))
+    y2 = y.reshape(-1, h)
+    if queries is None:  # [B * L, 3H] -> three [B, heads, L, hd] views
+        return torch.addmm(bias, y2, weight).view(b, n, 3, heads, hd).permute(2, 0, 3, 1, 4).unbind(0)
+    # keys/values for every token, queries (and all that follows) for the wanted ones
+    k, v = torch.addmm(bias[h:], y2, weight[:, h:]).view(b, n, 2, heads, hd).permute(2, 0, 3, 1, 4).unbind(0)
+    q = torch.addmm(bias[:h], y[:, queries].reshape(-1, h), weight[:, :h]).view(b, -1, heads, hd).transpose(1, 2)
+    return q, k, v
 
 
 def _attend(block: nn.Module, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,

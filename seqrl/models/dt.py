@@ -231,7 +231,7 @@ class DTPolicy:
             self.timesteps = torch.zeros(num_envs, k, dtype=torch.int64)
             self.mask = torch.zeros(num_envs, k, dtype=torch.int64)
         self.t = np.zeros(num_envs, dtype=np.int64)
-        self.target = torch.zeros(num_envs, dtype=torch.float64)
+        self.target = np.zeros(num_envs)  # [num_envs] float64: each slot's return still to get
 
     def buffers(self) -> tuple[torch.Tensor, ...]:
         """The per-slot state: the window's obs, actions, rtg, timesteps, mask, or when streaming the actions only."""
@@ -246,7 +246,7 @@ class DTPolicy:
         self.t[slots.numpy()] = 0
         if self.cache is not None:
             self.cache.clear(slots.numpy())
-        self.target[slots] = torch.as_tensor(targets, dtype=torch.float64)
+        self.target[slots.numpy()] = targets
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
@@ -254,13 +254,13 @@ class DTPolicy:
         DT is return-conditioned: an env's goal is ignored."""
         every = len(slots) == self.n and bool((slots == np.arange(self.n)).all())
         s = slice(None) if every else torch.as_tensor(slots)  # all slots: views, no gathers
-        first = torch.as_tensor(self.t[slots] == 0)
-        reward = torch.as_tensor(last_reward, dtype=torch.float64)
-        self.target[s] = torch.where(first, self.target[s], self.target[s] - reward)
+        first = self.t[slots] == 0
+        self.target[slots] = np.where(first, self.target[slots], self.target[slots] - last_reward)
+        rtg = torch.from_numpy(self.target[slots].astype(np.float32))
         dev = self.model.state_mean.device  # buffers live on the CPU; the model may not
         obs = torch.as_tensor(obs, dtype=torch.float32)
         if self.cache is not None:  # only the new tokens: a_{t-1}, R_t, s_t
-            inputs = (self.actions[s, 0], obs, self.target[s].float(), torch.as_tensor(self.t[slots]), first)
+            inputs = (self.actions[s, 0], obs, rtg, torch.from_numpy(self.t[slots]), torch.from_numpy(first))
             action = self.model.act_streaming(self.cache, None if every else slots,
                                               *(x.to(dev) for x in inputs)).cpu()
             self.actions[s, 0] = action.to(self.actions.dtype)
@@ -269,7 +269,7 @@ class DTPolicy:
                 buf[s] = torch.roll(buf[s], -1, dims=1)
             self.obs[s, -1] = obs
             self.actions[s, -1] = 0
-            self.rtg[s, -1] = self.target[s].float()
+            self.rtg[s, -1] = rtg
             self.timesteps[s, -1] = torch.as_tensor(self.t[slots])
             self.mask[s, -1] = 1
             action = self.model.act(*(b[s].to(dev) for b in self.buffers())).cpu()
