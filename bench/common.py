@@ -117,3 +117,12 @@ def merge_rows(path: str | Path, rows: list[dict[str, Any]]) -> None:
     merged = {key(r): r for r in old}
     merged.update({key(r): r for r in rows})
     write_atomic(path, json.dumps({"machine": machine(), "rows": sorted(merged.values(), key=key)}, indent=2))
+
+
+def train_minutes(cell: list[dict[str, Any]]) -> str:
+    """Mean wall minutes of a cell's trainings, with their CPU minutes where recorded (runs sharing the
+    cores take longer by the wall clock, not by the CPU)."""
+    wall = f"{statistics.mean([r['train_seconds'] for r in cell]) / 60:.1f}"
+    cpu = [r["train_cpu_seconds"] for r in cell if "train_cpu_seconds" in r]
+    return wall if not cpu else wall + f" ({statistics.mean(cpu) / 60:.1f} CPU" + (
+        f", {len(cpu)} of {len(cell)} seeds)" if len(cpu) < len(cell) else ")")

@@ -25,7 +25,7 @@ from threading import Lock
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, ROOT, dataset_path, merge_rows  # noqa: E402
+from common import RESULTS, ROOT, dataset_path, merge_rows, train_minutes  # noqa: E402
 
 HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps)
     "dt": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start"],  # DT's default windows
@@ -48,7 +48,7 @@ EVAL = {  # head -> extra seqrl eval options
 
 
 def run_logged(command: list[str], log: Path) -> float:
-    """Run a seqrl command with its output in `log`; its CPU seconds (user + system), which, unlike the wall
+    """Run a seqrl command with its output in `log` (named after the subcommand); its CPU seconds (user + system), which, unlike the wall
     time, do not grow when other runs share the cores. Exits with the log's last line if it fails."""
     with open(log, "w") as f:
         proc = subprocess.Popen(command, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
@@ -56,7 +56,7 @@ def run_logged(command: list[str], log: Path) -> float:
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode:
         last = (log.read_text().strip().splitlines() or ["(no output)"])[-1]
-        raise SystemExit(f"quality.py: seqrl {command[3]} exited {proc.returncode} ({log}): {last}")
+        raise SystemExit(f"quality.py: seqrl {log.stem} exited {proc.returncode} ({log}): {last}")
     return usage.ru_utime + usage.ru_stime
 
 
@@ -145,15 +145,13 @@ def main() -> None:
 
     with ThreadPoolExecutor(args.jobs) as pool:
         rows = list(pool.map(run_and_record, cells))
-    print(f"{'dataset':<26} {'head':<6} {'steps':>6} {'seeds':>5} {'normalized':>16} {'train min':>9} {'CPU min':>7}")
+    print(f"{'dataset':<26} {'head':<6} {'steps':>6} {'seeds':>5} {'normalized':>16}  train min")
     for d in args.datasets:
         for h in args.heads:
             cell = [r for r in rows if r["dataset"] == d and r["head"] == h]
             ns = np.array([r["normalized_score"] for r in cell])
-            cpu = [r["train_cpu_seconds"] for r in cell if "train_cpu_seconds" in r]
-            print(f"{d:<26} {h:<6} {cell[0]['steps']:>6} {len(cell):>5} {ns.mean():>9.1f} +/- {ns.std():>4.1f} "
-                  f"{np.mean([r['train_seconds'] for r in cell]) / 60:>9.1f} "
-                  f"{np.mean(cpu) / 60 if cpu else float('nan'):>7.1f}")
+            print(f"{d:<26} {h:<6} {cell[0]['steps']:>6} {len(cell):>5} {ns.mean():>9.1f} +/- {ns.std():>4.1f}  "
+                  f"{train_minutes(cell)}")
     print(f"wrote {args.json}")
 
 

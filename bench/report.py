@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RESULTS, ROOT  # noqa: E402
+from common import RESULTS, ROOT, train_minutes  # noqa: E402
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 
@@ -48,15 +48,6 @@ def display_command(command: str) -> str:
         else:
             out.append(w)
     return " ".join(out)
-
-
-def train_minutes(cell: list[dict]) -> str:
-    """Mean wall minutes of a cell's trainings, with their CPU minutes where recorded (runs sharing the
-    cores take longer by the wall clock, not by the CPU)."""
-    wall = f"{np.mean([r['train_seconds'] for r in cell]) / 60:.1f}"
-    cpu = [r["train_cpu_seconds"] for r in cell if "train_cpu_seconds" in r]
-    return wall if not cpu else wall + f" ({np.mean(cpu) / 60:.1f} CPU" + (
-        f", {len(cpu)} of {len(cell)} seeds)" if len(cpu) < len(cell) else ")")
 
 
 def quality_section(q: dict) -> list[str]:

@@ -240,13 +240,14 @@ class DTPolicy:
 
     def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
         """Start new episodes in `slots` ([M] indices) with commanded returns `targets` ([M])."""
-        slots = torch.as_tensor(slots)
+        slots = np.asarray(slots)
+        index = torch.as_tensor(slots)
         for buf in self.buffers():
-            buf[slots] = 0
-        self.t[slots.numpy()] = 0
+            buf[index] = 0
+        self.t[slots] = 0
         if self.cache is not None:
-            self.cache.clear(slots.numpy())
-        self.target[slots.numpy()] = targets
+            self.cache.clear(slots)
+        self.target[slots] = targets
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
@@ -255,8 +256,9 @@ class DTPolicy:
         every = len(slots) == self.n and bool((slots == np.arange(self.n)).all())
         s = slice(None) if every else torch.as_tensor(slots)  # all slots: views, no gathers
         first = self.t[slots] == 0
-        self.target[slots] = np.where(first, self.target[slots], self.target[slots] - last_reward)
-        rtg = torch.from_numpy(self.target[slots].astype(np.float32))
+        target = self.target[slots]
+        self.target[slots] = target = np.where(first, target, target - last_reward)
+        rtg = torch.from_numpy(target.astype(np.float32))
         dev = self.model.state_mean.device  # buffers live on the CPU; the model may not
         obs = torch.as_tensor(obs, dtype=torch.float32)
         if self.cache is not None:  # only the new tokens: a_{t-1}, R_t, s_t
