@@ -25,12 +25,21 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import dt_forward_flops, dt_stream_flops, gemm_gflops, hf_decision_transformer, machine, peak_rss_mb, write_json  # noqa: E402
+from common import (  # noqa: E402
+    dt_forward_flops,
+    dt_stream_flops,
+    gemm_gflops,
+    hf_decision_transformer,
+    machine,
+    peak_rss_mb,
+    write_json,
+)
 
 from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.evaluation.rollout import rollout  # noqa: E402
 from seqrl.hub import from_pretrained  # noqa: E402
-from seqrl.models.dt import DecisionTransformer, DTConfig, DTPolicy  # noqa: E402
+from seqrl.models.dt import DecisionTransformer, DTConfig
+from seqrl.policies.dt import DTStreamPolicy, dt_policy  # noqa: E402
 
 
 def hf_blog_loop(model, env_id: str, episodes: int, target: float, mean, std, scale: float, k: int, seed: int):
@@ -106,10 +115,10 @@ def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
 
 
 def policy_history(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> tuple[torch.Tensor, ...]:
-    """Roll num_envs envs `steps` steps with DTPolicy, commanded 3600 (envs that fall keep stepping: the
+    """Roll num_envs envs `steps` steps with dt_policy, commanded 3600 (envs that fall keep stepping: the
     histories stay valid inputs).  -> observations [E, T, obs_dim], targets [E, T], actions [E, T, act_dim]"""
     envs = [gym.make(env_id) for _ in range(num_envs)]
-    policy = DTPolicy(model, num_envs)
+    policy = dt_policy(model, num_envs)
     obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
     policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
     reward, slots = np.zeros(num_envs), np.arange(num_envs)
@@ -117,7 +126,7 @@ def policy_history(model: DecisionTransformer, env_id: str, num_envs: int, steps
     for _ in range(steps):
         action = policy.act(obs, reward, slots)
         o.append(torch.as_tensor(obs, dtype=torch.float32))
-        r.append(torch.from_numpy(policy.target).float())  # R_t, as the policy fed it (it drops at the next act)
+        r.append(torch.from_numpy(policy.targets.target).float())  # R_t, as the policy fed it (it drops at the next act)
         a.append(torch.as_tensor(action, dtype=torch.float32))
         out = [e.step(x) for e, x in zip(envs, action)]
         obs, reward = np.stack([x[0] for x in out]), np.array([x[1] for x in out])
@@ -172,7 +181,7 @@ def stream_exactness(model: DecisionTransformer, env_id: str, num_envs: int, ste
 class CountedPolicy:
     """A policy that counts its act() calls: over a rollout, env steps / calls = envs stepped per call."""
 
-    def __init__(self, policy: DTPolicy):
+    def __init__(self, policy: DTStreamPolicy):
         self.policy, self.calls = policy, 0
 
     def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
@@ -185,7 +194,7 @@ class CountedPolicy:
 
 
 def policy_call_profile(model: DecisionTransformer, num_envs: int, calls: int = 200) -> dict:
-    """What one DTPolicy.act for num_envs envs costs, all slots stepping: wall microseconds (as the rollout
+    """What one DT policy act() for num_envs envs costs, all slots stepping: wall microseconds (as the rollout
     times the policy) and the number of PyTorch calls it makes (torch functions and tensor methods,
     indexing included, as a TorchFunctionMode sees them), i.e. how much of a call is per-operator overhead
     rather than arithmetic."""
@@ -198,7 +207,7 @@ def policy_call_profile(model: DecisionTransformer, num_envs: int, calls: int = 
             Count.calls += 1
             return func(*args, **(kwargs or {}))
 
-    policy = DTPolicy(model, num_envs)
+    policy = dt_policy(model, num_envs)
     policy.reset(np.full(num_envs, 3600.0), np.arange(num_envs))
     g = np.random.default_rng(0)
     obs, reward, slots = g.normal(size=(num_envs, model.spec.obs_dim)), np.ones(num_envs), np.arange(num_envs)
@@ -249,8 +258,8 @@ def main() -> None:
     hf_rate, hf_env_share, hf_steps, _ = hf_blog_loop(hf, env_id, max(2, episodes // 4), target, mean, std,
                                                    model.cfg.return_scale, model.cfg.context_len, seed=0)
     n = min(args.num_envs, episodes)  # the envs a rollout of `episodes` runs
-    res = rollout(DTPolicy(model, n), env_id, episodes, target=target, num_envs=n, seed=0)
-    counted = CountedPolicy(DTPolicy(banded, n))
+    res = rollout(dt_policy(model, n), env_id, episodes, target=target, num_envs=n, seed=0)
+    counted = CountedPolicy(dt_policy(banded, n))
     stream = rollout(counted, env_id, episodes, target=target, num_envs=n, seed=0)
     stream_rate = sum(stream.lengths) / stream.total_seconds
     rate = sum(res.lengths) / res.total_seconds

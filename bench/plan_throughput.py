@@ -26,11 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common import RESULTS, dataset_path, machine, peak_rss_mb, write_json  # noqa: E402
 
 from seqrl.data.importers import load_d4rl_hdf5  # noqa: E402
+from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.data.windows import FlatEpisodes  # noqa: E402
 from seqrl.hub import from_pretrained  # noqa: E402
 from seqrl.models.tt import TrajectoryTransformer, TTConfig  # noqa: E402
-from seqrl.planning import TokenWindow, TTPolicy  # noqa: E402
-from seqrl.training import make_spec  # noqa: E402
+from seqrl.policies.tt import TokenWindow, TTPolicy  # noqa: E402
 
 
 def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: int,
@@ -121,8 +121,8 @@ def main() -> None:
         data = load_d4rl_hdf5(dataset_path("hopper-medium-replay-v5"))
         torch.manual_seed(0)
         cfg = TTConfig(context_len=5)
-        model = TrajectoryTransformer(cfg, make_spec(data, "hopper-medium-replay-v5"))
-        model.fit_tokenizer(FlatEpisodes(data, discount=cfg.discount, termination_penalty=cfg.termination_penalty))
+        model = TrajectoryTransformer(cfg, DataSpec.from_episodes(data, "hopper-medium-replay-v5"))
+        model.prepare(FlatEpisodes(data, discount=cfg.discount, termination_penalty=cfg.termination_penalty))
     model.eval()
     paper = model.cfg.plan_context
     # (beam, horizon, context transitions): the paper's two beam settings, and the one bench/quality.py evaluates

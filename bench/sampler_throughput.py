@@ -17,9 +17,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common import dataset_path, machine, median_rate, peak_rss_mb, write_json  # noqa: E402
 
 from seqrl.data.importers import load_source  # noqa: E402
+from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.data.windows import FlatEpisodes, WindowSampler  # noqa: E402
 from seqrl.models.dt import DecisionTransformer, DTConfig  # noqa: E402
-from seqrl.training import make_spec  # noqa: E402
 
 
 def main() -> None:
@@ -44,7 +44,7 @@ def main() -> None:
 
     sample()
     rate, _ = median_rate(sample, 5)
-    model = DecisionTransformer(cfg, make_spec(data, args.dataset)).train()
+    model = DecisionTransformer(cfg, DataSpec.from_episodes(data, args.dataset)).train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
     batch = sampler.sample()
 

@@ -16,12 +16,22 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import dataset_path, dt_forward_flops, gemm_gflops, hf_decision_transformer, machine, median_rate, peak_rss_mb, write_json  # noqa: E402
+from common import (  # noqa: E402
+    dataset_path,
+    dt_forward_flops,
+    gemm_gflops,
+    hf_decision_transformer,
+    machine,
+    median_rate,
+    peak_rss_mb,
+    write_json,
+)
 
 from seqrl.data.importers import load_source  # noqa: E402
+from seqrl.data.spec import DataSpec
 from seqrl.data.windows import FlatEpisodes, WindowSampler  # noqa: E402
 from seqrl.models.dt import DecisionTransformer, DTConfig  # noqa: E402
-from seqrl.training import make_spec, param_groups  # noqa: E402
+from seqrl.training.optim import param_groups  # noqa: E402
 
 
 def flops_per_step(cfg: DTConfig, batch: int, pruned: bool = False) -> float:
@@ -45,7 +55,7 @@ def main() -> None:
     torch.manual_seed(0)
 
     data = load_source(str(dataset_path(args.dataset)))
-    spec = make_spec(data, args.dataset)
+    spec = DataSpec.from_episodes(data, args.dataset)
     cfg = DTConfig()
     sampler = WindowSampler(FlatEpisodes(data), cfg.context_len, args.batch_size, seed=0)
     batches = [sampler.sample() for _ in range(args.steps)]

@@ -14,8 +14,18 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from seqrl.config import (CollectConfig, EvalConfig, OneLineParser, RolloutConfig, SweepConfig, TrainConfig, add_dataclass_args,
-                          config_from_args, parse_json_object)
+from seqrl.config import (
+    CollectConfig,
+    EvalConfig,
+    OneLineParser,
+    RolloutConfig,
+    SweepConfig,
+    TrainConfig,
+    add_dataclass_args,
+    config_from_args,
+    given_options,
+    parse_json_object,
+)
 from seqrl.errors import SeqrlError
 
 
@@ -35,7 +45,7 @@ def cmd_train(argv: Sequence[str], prog: str) -> int:
     from seqrl.heads import model_config
 
     model_cfg = model_config(known.algo, **vars(config_from_args(head.config_cls, ns, exclude=tuple(head.settings))))
-    from seqrl.training import fit
+    from seqrl.training.trainer import fit
 
     out = fit(cfg, model_cfg)
     from accelerate import PartialState
@@ -45,16 +55,23 @@ def cmd_train(argv: Sequence[str], prog: str) -> int:
     return 0
 
 
-def planner_options(cfg: RolloutConfig) -> dict[str, Optional[int]]:
-    """TT planner overrides given on the command line (None: the model's setting)."""
-    return {"beam_width": cfg.beam_width, "horizon": cfg.horizon, "n_expand": cfg.n_expand,
-            "plan_context": cfg.plan_context, "plan_window": cfg.plan_window}  # checked by the TT policy
+def add_policy_args(parser: argparse.ArgumentParser) -> list[type]:
+    """Each head's evaluation options (TT's planner, RvS-R's --hold-target, RvS-G's --goal), in one group."""
+    from seqrl.heads import policy_option_classes
+
+    classes = policy_option_classes()
+    group = parser.add_argument_group("head-specific options (checked against the model's head)")
+    for cls in classes:
+        add_dataclass_args(group, cls, overrides=True)  # type: ignore[arg-type]
+    return classes
 
 
 def cmd_eval(argv: Sequence[str], prog: str) -> int:
     parser = OneLineParser(prog=prog, description="Roll a saved model out in its env at one or more target returns.")
     add_dataclass_args(parser, EvalConfig, positional=("model",))
-    cfg = config_from_args(EvalConfig, parser.parse_args(argv))
+    option_classes = add_policy_args(parser)
+    ns = parser.parse_args(argv)
+    cfg = config_from_args(EvalConfig, ns)
     if cfg.video:
         # headless MuJoCo rendering; the default GLFW backend aborts the process on a machine without a display
         os.environ.setdefault("MUJOCO_GL", "egl")
@@ -66,7 +83,7 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
     targets = targets or [model.spec.return_max]
     results = evaluate(model, env_id, targets, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed,
                        env_kwargs=env_kwargs, max_episode_steps=cfg.max_episode_steps, video_dir=cfg.video,
-                       policy_options={**planner_options(cfg), "hold_target": cfg.hold_target, "goal": cfg.goal})
+                       policy_options=given_options(option_classes, ns))
     print(format_table(results))
     text = json.dumps(results, indent=2)
     if cfg.json:
@@ -101,7 +118,9 @@ def _rollout_setup(cfg: RolloutConfig) -> tuple:
 def cmd_sweep(argv: Sequence[str], prog: str) -> int:
     parser = OneLineParser(prog=prog, description="Evaluate a model over many target returns: CSV, JSON and a plot.")
     add_dataclass_args(parser, SweepConfig, positional=("model",))
-    cfg = config_from_args(SweepConfig, parser.parse_args(argv))
+    option_classes = add_policy_args(parser)
+    ns = parser.parse_args(argv)
+    cfg = config_from_args(SweepConfig, ns)
     if bool(cfg.targets) == bool(cfg.target_range):
         raise SeqrlError("give exactly one of --targets or --target-range")
     if cfg.target_range:
@@ -118,7 +137,7 @@ def cmd_sweep(argv: Sequence[str], prog: str) -> int:
 
     model, env_id, env_kwargs = _rollout_setup(cfg)
     rows = sweep(model, env_id, targets, list(cfg.seeds), cfg.episodes, cfg.num_envs, env_kwargs,
-                 cfg.max_episode_steps, {**planner_options(cfg), "hold_target": cfg.hold_target})
+                 cfg.max_episode_steps, given_options(option_classes, ns))
     if PartialState().is_main_process:
         if not cfg.out and not Path(cfg.model).is_dir():
             raise SeqrlError("--out is required when MODEL is a Hub repo id")
@@ -157,7 +176,7 @@ def cmd_collect(argv: Sequence[str], prog: str) -> int:
     cfg = config_from_args(CollectConfig, parser.parse_args(argv))
     if not cfg.env:
         raise SeqrlError("--env is required")
-    from seqrl.data.collect import collect
+    from seqrl.evaluation.collect import collect
 
     path, data = collect(cfg.env, cfg.policy, cfg.episodes, cfg.out or None, cfg.seed, cfg.num_envs,
                          parse_json_object(cfg.env_kwargs, "--env-kwargs"), cfg.target, cfg.max_episode_steps,

@@ -12,7 +12,6 @@ import ast
 import dataclasses
 import inspect
 import json
-import sys
 import textwrap
 import typing
 from dataclasses import dataclass, field
@@ -95,18 +94,6 @@ class RolloutConfig:
     """Environments stepped together, with one batched forward pass per step."""
     max_episode_steps: Optional[int] = None
     """Override the env's time limit."""
-    hold_target: bool = False
-    """RvS-R: keep w = target / H constant (the paper's form) instead of decrementing it by rewards."""
-    beam_width: Optional[int] = None
-    """TT: beams kept by the planner (default: the model's saved setting)."""
-    horizon: Optional[int] = None
-    """TT: imagined steps per plan (default: the model's saved setting)."""
-    n_expand: Optional[int] = None
-    """TT: action samples per beam and step (default: the model's saved setting)."""
-    plan_context: Optional[int] = None
-    """TT: previous real transitions kept as context (default: the model's saved setting)."""
-    plan_window: Optional[int] = None
-    """TT: transitions the model sees while planning (default: the model's saved setting)."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
 
@@ -119,8 +106,6 @@ class EvalConfig(RolloutConfig):
     """Target return (raw reward units); repeat for a small return-conditioning sweep. Default: the best return in the training data."""
     target_normalized: list[float] = field(default_factory=list)
     """Target as a normalized score (0 = random, 100 = expert reference return); repeatable."""
-    goal: Optional[list[float]] = None
-    """RvS-G: the goal, one value per goal dimension (repeat --goal V for each; default: the env's goal)."""
     seed: int = 0
     """Episode i is reset with seed + i, so results do not depend on --num-envs."""
     json: Optional[str] = None
@@ -204,9 +189,11 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: tuple[str, ...] = (),
-                       exclude: tuple[str, ...] = (), defaults: Optional[dict[str, Any]] = None) -> None:
+                       exclude: tuple[str, ...] = (), defaults: Optional[dict[str, Any]] = None,
+                       overrides: bool = False) -> None:
     """Add one --option per field of `cls` (fields in `positional` become positionals; `exclude` are skipped;
-    `defaults` override the dataclass defaults)."""
+    `defaults` override the dataclass defaults). overrides=True: every option defaults to None, meaning
+    "the saved model's setting" (read back with `given_options`)."""
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
@@ -214,8 +201,9 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: t
             continue
         tp = hints[f.name]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-        default = (defaults or {}).get(f.name, default)
-        shown = "" if default in (None, "", [], ()) else f" (default: {default})"
+        default = None if overrides else (defaults or {}).get(f.name, default)
+        shown = " (default: the model's setting)" if overrides else (
+            "" if default in (None, "", [], ()) else f" (default: {default})")
         kwargs: dict[str, Any] = {"help": docs.get(f.name, "") + shown, "dest": f.name}
         origin = typing.get_origin(tp)
         args = typing.get_args(tp)
@@ -256,6 +244,12 @@ def config_from_args(cls: type, ns: argparse.Namespace, exclude: tuple[str, ...]
     return cls(**values)
 
 
+def given_options(classes: list[type], ns: argparse.Namespace) -> dict[str, Any]:
+    """The fields of `classes` given on the command line (added with overrides=True): name -> value."""
+    names = {f.name for cls in classes for f in dataclasses.fields(cls)}
+    return {name: getattr(ns, name) for name in names if getattr(ns, name, None) is not None}
+
+
 def parse_json_object(text: str, what: str) -> dict[str, Any]:
     """Parse a JSON object given on the command line, with a one-line error naming `what`."""
     try:
@@ -282,9 +276,3 @@ def check_positive(value: float, option: str, allow_zero: bool = False) -> None:
     """One-line error for a count or rate that must be > 0 (or >= 0)."""
     if value < 0 or (value == 0 and not allow_zero):
         raise SeqrlError(f"{option} must be {'>= 0' if allow_zero else '> 0'}; got {value}")
-
-
-def prog_name(sub: str) -> str:
-    """`seqrl train` style program name for parsers."""
-    base = "seqrl" if sys.argv and sys.argv[0].endswith("seqrl") else sys.argv[0].rsplit("/", 1)[-1]
-    return f"{base} {sub}".strip()

@@ -21,6 +21,7 @@ from safetensors.torch import load_file, save_file
 from seqrl import __version__
 from seqrl.data.spec import DataSpec
 from seqrl.errors import SeqrlError
+from seqrl.heads import algo_of, get_head
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -28,8 +29,6 @@ EVAL_RESULTS_NAME = "eval_results.json"
 
 
 def model_config_dict(model: torch.nn.Module, training: Optional[dict[str, Any]] = None) -> dict[str, Any]:
-    from seqrl.heads import algo_of
-
     return {"seqrl_version": __version__, "algo": algo_of(model), "model": dataclasses.asdict(model.cfg),
             "data": model.spec.to_dict(), "training": training or {}}
 
@@ -75,14 +74,8 @@ def resolve_model_dir(path_or_repo_id: str) -> Path:
     return resolve_model_dir(local)
 
 
-def read_config(path: str | os.PathLike) -> dict[str, Any]:
-    return json.loads((resolve_model_dir(str(path)) / CONFIG_NAME).read_text())
-
-
 def from_pretrained(path_or_repo_id: str) -> torch.nn.Module:
     """Load a model saved by `save_pretrained` from a directory or a Hub repo id (eval mode)."""
-    from seqrl.heads import get_head
-
     directory = resolve_model_dir(path_or_repo_id)
     try:
         cfg = json.loads((directory / CONFIG_NAME).read_text())
@@ -107,7 +100,6 @@ def from_pretrained(path_or_repo_id: str) -> torch.nn.Module:
 def model_card_text(config: dict[str, Any], eval_results: Optional[list[dict[str, Any]]], repo_id: str) -> str:
     """README.md with YAML metadata (library, tags, env, dataset, model-index from eval results)."""
     import yaml
-    from seqrl.heads import get_head
 
     data = config.get("data", {})
     env_id = data.get("env_id") or "unknown"

@@ -44,8 +44,8 @@ def synthetic() -> Episodes:
 @pytest.fixture(scope="session")
 def reacher_data(tmp_path_factory):
     """A small Reacher-v5 dataset from the scripted expert at two noise levels (real `seqrl collect`)."""
-    from seqrl.data.collect import collect
     from seqrl.data.episodes import merge_episodes
+    from seqrl.evaluation.collect import collect
 
     root = tmp_path_factory.mktemp("reacher")
     _, good = collect("Reacher-v5", "expert:0.1", 12, str(root / "good"), seed=0, num_envs=4)

@@ -188,7 +188,6 @@ def test_collect_with_a_trained_model(trained, tmp_path):
 
 def test_two_process_ddp_training_resumes_exactly(reacher_data, tmp_path):
     """torchrun with 2 CPU processes (gloo): per-process RNG state, and a resumed run matches a straight one."""
-    import shutil
 
     import torch
     from safetensors.torch import load_file

@@ -1,18 +1,19 @@
 import numpy as np
 import pytest
 
-from seqrl.data.collect import collect, make_behaviour_policy
 from seqrl.data.episodes import Episodes
 from seqrl.envs import make_env
 from seqrl.errors import SeqrlError
+from seqrl.evaluation.collect import collect
 from seqrl.evaluation.rollout import rollout
+from seqrl.policies.behaviour import make_behaviour_policy
 
 
 def test_reacher_expert_beats_random_and_noise_grades_quality():
     env = make_env("Reacher-v5")
     means = {}
     for spec in ("random", "expert", "expert:0.5"):
-        policy, _ = make_behaviour_policy(spec, "Reacher-v5", env, 0, 4, None)
+        policy = make_behaviour_policy(spec, "Reacher-v5", env, 0)
         means[spec] = np.mean(rollout(policy, "Reacher-v5", 8, num_envs=4).returns)
     assert means["expert"] > means["expert:0.5"] > means["random"]
     assert means["expert"] > -8

@@ -4,18 +4,20 @@ import numpy as np
 import pytest
 import torch
 
+from seqrl.config import TrainConfig
+from seqrl.data.spec import DataSpec
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.hub import from_pretrained, save_pretrained
-from seqrl.models.dt import DecisionTransformer, DTConfig, DTPolicy
-from seqrl.config import TrainConfig
-from seqrl.training import fit, make_spec
+from seqrl.models.dt import DecisionTransformer, DTConfig
+from seqrl.policies.dt import dt_policy
+from seqrl.training.trainer import fit
 from tests.conftest import TINY_DT, make_episode
 
 
 def tiny_model(data, cfg=TINY_DT, seed=0):
     torch.manual_seed(seed)
-    return DecisionTransformer(cfg, make_spec(data, "test"))
+    return DecisionTransformer(cfg, DataSpec.from_episodes(data, "test"))
 
 
 def test_forward_shapes_and_finite_loss(synthetic):
@@ -101,7 +103,7 @@ def test_actions_stay_in_env_bounds(synthetic):
 
 def test_policy_decrements_target_by_each_reward(synthetic):
     model = tiny_model(synthetic)
-    policy = DTPolicy(model, num_envs=2)
+    policy = dt_policy(model, num_envs=2)
     policy.reset(np.array([100.0, 50.0]), np.array([0, 1]))
     obs = np.zeros((2, 3), np.float32)
     rewards = [np.array([0.0, 0.0]), np.array([3.0, -1.0]), np.array([2.5, 4.0]), np.array([1.0, 1.0])]
@@ -123,7 +125,7 @@ def test_policy_matches_model_on_the_same_window(synthetic):
     """The batched rollout state feeds the model exactly the window the sampler would build."""
     model = tiny_model(synthetic).eval()
     ep = synthetic.episodes[3]
-    policy = DTPolicy(model, 1)
+    policy = dt_policy(model, 1)
     total = float(ep["rewards"].sum())
     policy.reset(np.array([total]), np.array([0]))
     prev_r = 0.0
@@ -188,7 +190,7 @@ def test_banded_policy_streams_exactly_what_the_training_window_computes(synthet
     steps = 20
     obs = rng.normal(size=(steps, 3, 3)).astype(np.float32)
     rewards = rng.normal(size=(steps, 3))
-    policy = DTPolicy(model, 3)
+    policy = dt_policy(model, 3)
     policy.reset(np.array([10.0, 20.0, 30.0]), np.arange(3))
     history = {slot: [] for slot in range(3)}  # (obs, rtg, t, action) per step of the current episode
     target = np.array([10.0, 20.0, 30.0])
@@ -238,7 +240,7 @@ def test_banded_policy_streams_discrete_actions_as_the_window_does():
                 p.fill_(1.0 if "ln" in name and name.endswith("weight") else 0.0)
     k, steps = BANDED.context_len, 14
     obs = rng.normal(scale=5.0, size=(steps, 2, 3)).astype(np.float32)
-    policy = DTPolicy(model, 2)
+    policy = dt_policy(model, 2)
     policy.reset(np.array([10.0, 20.0]), np.arange(2))
     taken = []
     for t in range(steps):

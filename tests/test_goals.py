@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from seqrl.data.collect import collect
 from seqrl.data.episodes import Episodes
 from seqrl.data.importers import load_source
+from seqrl.data.spec import DataSpec
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.errors import SeqrlError
+from seqrl.evaluation.collect import collect
 from seqrl.heads import make_policy, model_config
 from seqrl.models.rvs import RvSModel
-from seqrl.training import make_spec
 
 ENV = "PointMaze_UMaze-v3"
 
@@ -37,14 +37,14 @@ def test_pointmaze_expert_and_goal_fields_round_trip(maze):
 
 
 def test_expert_reaches_goals_that_random_misses():
-    from seqrl.data.collect import make_behaviour_policy
     from seqrl.envs import make_env
     from seqrl.evaluation.rollout import rollout
+    from seqrl.policies.behaviour import make_behaviour_policy
 
     env = make_env(ENV)
     rates = {}
     for spec in ("random", "expert"):
-        policy, _ = make_behaviour_policy(spec, ENV, env, 0, 4, None)
+        policy = make_behaviour_policy(spec, ENV, env, 0)
         rates[spec] = np.mean(rollout(policy, ENV, 32, num_envs=8).successes)
     assert rates["expert"] == 1.0 and rates["random"] < 0.5
 
@@ -64,7 +64,7 @@ def test_hindsight_goals_are_future_achieved_goals(maze):
 
 def test_rvs_g_uses_the_env_goal_unless_given_one(maze):
     _, data = maze
-    model = RvSModel(model_config("rvs-g", hidden_dim=8), make_spec(data, "pm"))
+    model = RvSModel(model_config("rvs-g", hidden_dim=8), DataSpec.from_episodes(data, "pm"))
     assert model.spec.goal_dim == 2 and len(model.goal_index) == 2
     seen = []
     model.act = lambda obs, outcome: (seen.append(outcome.clone()), torch.zeros(len(obs), 2))[1]

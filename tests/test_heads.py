@@ -5,12 +5,13 @@ import pytest
 import torch
 
 from seqrl.config import TrainConfig
+from seqrl.data.spec import DataSpec
 from seqrl.data.targets import average_reward_to_go, hindsight_goal_indices, top_percent_episodes
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.heads import HEADS, algo_of, make_policy, model_config
 from seqrl.hub import from_pretrained
-from seqrl.models.rvs import RvSPolicy
-from seqrl.training import fit, make_spec
+from seqrl.policies.rvs import RvSPolicy
+from seqrl.training.trainer import fit
 
 SMALL = {"dt": dict(embed_dim=16, n_layer=1, context_len=4), "rvs-r": dict(hidden_dim=32),
          "rvs-g": dict(hidden_dim=32, goal_dims=[0, 2]), "bc": dict(hidden_dim=32),
@@ -52,7 +53,7 @@ def test_average_reward_to_go_hand_computed():
 
 
 def test_rvs_policy_decrements_or_holds_the_target(synthetic):
-    spec = make_spec(synthetic, "t")  # longest episode: 12 steps = H
+    spec = DataSpec.from_episodes(synthetic, "t")  # longest episode: 12 steps = H
     from seqrl.models.rvs import RvSModel
 
     model = RvSModel(model_config("rvs-r", hidden_dim=8), spec)
@@ -92,7 +93,7 @@ def test_top_percent_episodes():
 
 
 def test_filtered_bc_samples_only_top_episodes(synthetic, tmp_path):
-    from seqrl.training import top_percent_weights
+    from seqrl.training.trainer import top_percent_weights
 
     w = top_percent_weights(synthetic, 20)  # 1 of 5 episodes
     best = int(np.argmax(synthetic.returns))

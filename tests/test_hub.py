@@ -6,10 +6,10 @@ import pytest
 import torch
 from huggingface_hub import ModelCard
 
+from seqrl.data.spec import DataSpec
 from seqrl.errors import SeqrlError
 from seqrl.hub import EVAL_RESULTS_NAME, from_pretrained, push_to_hub, save_pretrained
 from seqrl.models.dt import DecisionTransformer
-from seqrl.training import make_spec
 from tests.conftest import TINY_DT
 
 
@@ -28,7 +28,7 @@ class FakeApi:
 def saved(synthetic, tmp_path):
     synthetic.metadata["env_id"] = "Hopper-v5"
     torch.manual_seed(0)
-    model = DecisionTransformer(TINY_DT, make_spec(synthetic, "user/hopper-data"))
+    model = DecisionTransformer(TINY_DT, DataSpec.from_episodes(synthetic, "user/hopper-data"))
     save_pretrained(model, tmp_path / "m")
     results = [{"target_return": 3600.0, "returns": [1500.0, 1700.0], "mean_return": 1600.0, "std_return": 100.0,
                 "normalized_score": 49.8, "episodes": 2, "env_id": "Hopper-v5", "seed": 0}]

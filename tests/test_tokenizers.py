@@ -35,15 +35,6 @@ def test_quantile_bins_hold_equal_mass():
     assert counts.min() >= 950 and counts.max() <= 1050
 
 
-def test_offsets_and_vocab_and_json(tmp_path):
-    d = Discretizer.fit(np.random.default_rng(2).normal(size=(50, 5)), num_bins=7, kind="quantile")
-    assert d.offsets().tolist() == [0, 7, 14, 21, 28] and d.vocab_size == 35
-    d.save(tmp_path / "disc.json")
-    e = Discretizer.load(tmp_path / "disc.json")
-    x = np.random.default_rng(3).normal(size=(20, 5))
-    assert e.encode(x).tolist() == d.encode(x).tolist() and e.kind == "quantile"
-
-
 def test_encode_keeps_leading_shape_and_decodes_column_slices():
     d = Discretizer.fit(np.random.default_rng(4).normal(size=(200, 4)), num_bins=10, kind="uniform")
     x = torch.randn(3, 5, 4)

@@ -10,7 +10,9 @@ from seqrl.config import TrainConfig
 from seqrl.data.windows import WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.hub import from_pretrained
-from seqrl.training import checkpoints, fit, lr_factor
+from seqrl.training.checkpoints import checkpoints
+from seqrl.training.optim import lr_factor
+from seqrl.training.trainer import fit
 from tests.conftest import TINY_DT
 
 

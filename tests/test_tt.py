@@ -6,12 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from seqrl.data.spec import DataSpec
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.hub import from_pretrained, save_pretrained
-from seqrl.models.tt import TrajectoryTransformer, TTConfig
-from seqrl.models.tt import KVBuffer
-from seqrl.planning import PlanSettings, TokenWindow, TTPolicy, beam_plan, draw, filter_bins
-from seqrl.training import make_spec
+from seqrl.models.tt import KVBuffer, TrajectoryTransformer, TTConfig
+from seqrl.policies.tt import TokenWindow, TTPolicy, beam_plan, draw, filter_bins, planner_settings
 
 SMALL = TTConfig(embed_dim=16, n_layer=2, n_head=2, context_len=4, plan_context=2, plan_window=2, num_bins=10, beam_width=6,
                  horizon=3, n_expand=2, termination_penalty=-10.0)
@@ -20,8 +19,8 @@ SMALL = TTConfig(embed_dim=16, n_layer=2, n_head=2, context_len=4, plan_context=
 def make_model(data, cfg=SMALL, seed=0):
     flat = FlatEpisodes(data, discount=cfg.discount, termination_penalty=cfg.termination_penalty)
     torch.manual_seed(seed)
-    model = TrajectoryTransformer(cfg, make_spec(data, "synthetic"))
-    model.fit_tokenizer(flat)
+    model = TrajectoryTransformer(cfg, DataSpec.from_episodes(data, "synthetic"))
+    model.prepare(flat)
     return model.eval(), flat
 
 
@@ -104,7 +103,7 @@ def prefix_of(model, lengths, seed=0):
 def test_cached_and_uncached_plans_are_equal(synthetic):
     model, _ = make_model(synthetic)
     # horizon 4 with a 2-transition window: the window slides several times inside one plan
-    settings = PlanSettings.of(model, horizon=4, beam_width=5)
+    settings = planner_settings(model, horizon=4, beam_width=5)
     prefix, first = prefix_of(model, [2, 0, 1])
     plans = [beam_plan(model, prefix, first, settings, [np.random.default_rng([7, e]) for e in range(3)],
                        use_cache=c) for c in (True, False)]
@@ -114,7 +113,7 @@ def test_cached_and_uncached_plans_are_equal(synthetic):
 
 def test_an_envs_plan_does_not_depend_on_the_others(synthetic):
     model, _ = make_model(synthetic)
-    settings = PlanSettings.of(model)
+    settings = planner_settings(model)
     prefix, first = prefix_of(model, [2, 0, 1])  # left padding differs between envs
     rngs = lambda: [np.random.default_rng([3, e]) for e in range(3)]  # noqa: E731
     together = beam_plan(model, prefix, first, settings, rngs())
@@ -218,8 +217,8 @@ class StubTT:
 
 def test_beam_scores_rewards_and_values_in_their_slots():
     stub = StubTT()
-    settings = PlanSettings(beam_width=4, horizon=2, n_expand=4, plan_context=1, plan_window=3, k_obs=1, k_act=0,
-                            cdf_act=0.0, discount=0.9)
+    settings = TTConfig(beam_width=4, horizon=2, n_expand=4, plan_context=1, plan_window=3, k_obs=1, k_act=0,
+                        cdf_act=0.0, discount=0.9, context_len=3)
     prefix, first = torch.zeros(2, 1, dtype=torch.long), torch.zeros(2, dtype=torch.long)
     plan = beam_plan(stub, prefix, first, settings, [np.random.default_rng(e) for e in range(2)], use_cache=False)
     assert plan.shape == (2, 2 * 4 - 1)

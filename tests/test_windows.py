@@ -1,4 +1,3 @@
-import numpy as np
 import torch
 
 from seqrl.data.targets import returns_to_go

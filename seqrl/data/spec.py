@@ -12,6 +12,10 @@ from typing import Any, Optional
 
 import numpy as np
 
+from seqrl.data.episodes import Episodes
+
+MIN_STD = 1e-6  # floor of every standard deviation, so constant dimensions normalize to 0, not NaN
+
 
 @dataclass(frozen=True)
 class DataSpec:
@@ -61,6 +65,43 @@ class DataSpec:
     """Return of a random policy, for normalized scores."""
     ref_max_return: Optional[float] = None
     """Return of an expert policy, for normalized scores."""
+
+    @classmethod
+    def from_episodes(cls, data: Episodes, source: str, max_ep_len: Optional[int] = None) -> "DataSpec":
+        """The spec of a validated dataset: dimensions, action bounds, state and return statistics."""
+        md = data.metadata
+        obs = np.concatenate([e["observations"] for e in data.episodes]).astype(np.float64)
+        act = np.concatenate([e["actions"] for e in data.episodes])
+        returns = data.returns
+        space = md.get("action_space") or {}
+        if data.discrete:
+            n = int(space.get("n", int(act.max()) + 1))
+            low, high, act_dim = [], [], 1
+        else:
+            n, act_dim = 0, act.shape[1]
+            if space.get("type") == "Box":
+                low, high = list(space["low"]), list(space["high"])
+            else:  # no env known: the data's own range, widened by 1 where a dimension is constant
+                lo, hi = act.min(0), act.max(0)
+                flat_dim = hi <= lo
+                low, high = np.where(flat_dim, lo - 1, lo).tolist(), np.where(flat_dim, hi + 1, hi).tolist()
+        longest = int(data.lengths.max())
+        goal_fields = {}
+        if data.has_goals:
+            goals = np.concatenate([e["achieved_goal"] for e in data.episodes]).astype(np.float64)
+            goal_fields = {"goal_dim": goals.shape[1], "goal_mean": goals.mean(0).tolist(),
+                           "goal_std": np.maximum(goals.std(0), MIN_STD).tolist()}
+        rewards = np.concatenate([e["rewards"] for e in data.episodes])
+        return cls(**goal_fields,
+                   obs_dim=obs.shape[1], act_dim=act_dim, discrete=data.discrete, num_actions=n, action_low=low,
+                   action_high=high, state_mean=obs.mean(0).tolist(),
+                   state_std=np.maximum(obs.std(0), MIN_STD).tolist(),
+                   max_ep_len=max(max_ep_len or md.get("max_episode_steps") or 0, longest), longest_episode=longest,
+                   reward_scale=max(float(np.mean(np.abs(rewards))), MIN_STD),
+                   env_id=md.get("env_id"), env_kwargs=md.get("env_kwargs", {}), dataset=source,
+                   return_min=float(returns.min()), return_mean=float(returns.mean()),
+                   return_max=float(returns.max()), ref_min_return=md.get("ref_min_return"),
+                   ref_max_return=md.get("ref_max_return"))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

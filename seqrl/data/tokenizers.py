@@ -4,14 +4,12 @@ Uniform bins split [min, max] evenly; quantile bins hold equal shares of the dat
 both). Tokens of column j live at offset j * N in one shared vocabulary. Decoding returns the bin's
 centre (uniform) or the mean of the fitted data inside the bin (quantile), so a round trip is off by at
 most one bin width. Fitted with numpy, applied with torch (on any device, inside a model's forward);
-the TT model keeps edges and centres as buffers in its safetensors. Also saved as JSON: no pickle.
+the TT model keeps edges and centres as buffers in its safetensors.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -24,18 +22,6 @@ class Discretizer:
     edges: torch.Tensor  # [D, N + 1] float64 bin edges per column (increasing)
     centres: torch.Tensor  # [D, N] float64 value each bin decodes to
     kind: str  # "uniform" or "quantile"
-
-    @property
-    def num_bins(self) -> int:
-        return self.centres.shape[1]
-
-    @property
-    def num_columns(self) -> int:
-        return self.centres.shape[0]
-
-    @property
-    def vocab_size(self) -> int:
-        return self.num_columns * self.num_bins
 
     @classmethod
     def fit(cls, data: np.ndarray, num_bins: int = 100, kind: str = "uniform") -> "Discretizer":
@@ -77,22 +63,3 @@ class Discretizer:
         centres = self.centres[columns]  # [d, N]
         cols = torch.arange(centres.shape[0], device=tokens.device).expand(tokens.shape)
         return centres[cols, tokens]
-
-    def offsets(self) -> torch.Tensor:
-        """[D] vocabulary offset of each column: column j's bin b is token j * N + b."""
-        return torch.arange(self.num_columns) * self.num_bins
-
-    def to_dict(self) -> dict:
-        return {"kind": self.kind, "edges": self.edges.tolist(), "centres": self.centres.tolist()}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Discretizer":
-        return cls(torch.tensor(d["edges"], dtype=torch.float64), torch.tensor(d["centres"], dtype=torch.float64),
-                   d["kind"])
-
-    def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict()))
-
-    @classmethod
-    def load(cls, path: str | Path) -> "Discretizer":
-        return cls.from_dict(json.loads(Path(path).read_text()))

@@ -6,8 +6,7 @@ left-padded at the episode start, as the model sees its history at evaluation. a
 paper's code, CORL, the HF blog, and DT's default): the window starts there and is cut at the episode's
 end, left-padded. The two weight steps differently: an end-anchored window never holds an episode's last
 steps early in the window, so those steps appear in fewer windows; a start-anchored one does the same to
-the first steps. On Hopper medium-replay, DT scores higher with start (README, Results). Sampling is
-index arithmetic over flat tensors: no per-sample Python.
+the first steps. Sampling is index arithmetic over flat tensors: no per-sample Python.
 """
 
 from __future__ import annotations
@@ -20,6 +19,20 @@ import torch
 
 from seqrl.data.episodes import Episodes
 from seqrl.data.targets import flat_discounted_values, flat_returns_to_go, hindsight_goal_indices
+
+
+@dataclass(frozen=True)
+class DataNeeds:
+    """What the data pipeline computes for a head (each head config's `data_needs()`)."""
+
+    context_len: int
+    """K: steps per training window."""
+    discount: Optional[float] = None
+    """Discount of the per-step value (TT's value token); None: no values are computed."""
+    termination_penalty: float = 0.0
+    """Added to a terminating step's reward before values are computed."""
+    hindsight_goals: bool = False
+    """Draw one hindsight goal per window from the same episode's future (RvS-G)."""
 
 
 @dataclass

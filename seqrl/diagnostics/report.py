@@ -13,7 +13,9 @@ any policy can achieve in expectation (the oracle's min and max where P exists, 
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
@@ -22,8 +24,16 @@ import numpy as np
 
 from seqrl.config import TrainConfig, parse_json_object
 from seqrl.data.episodes import Episodes
+from seqrl.data.importers import load_source
+from seqrl.diagnostics.oracle import oracle_return
+from seqrl.diagnostics.relabel import expected_returns, luck_analysis, relabel
+from seqrl.envs import env_max_steps, make_env
 from seqrl.errors import SeqrlError
+from seqrl.evaluation.collect import collect
+from seqrl.evaluation.evaluate import evaluate
+from seqrl.hub import from_pretrained
 from seqrl.models.dt import DTConfig
+from seqrl.training.trainer import fit
 
 METHODS = ("naive", "esper", "expected")
 
@@ -60,20 +70,22 @@ class DiagnoseConfig:
     """torch CPU threads (0: torch's default)."""
 
 
-def _train_dt(data: Episodes, out: Path, steps: int, seed: int, source: str) -> Any:
-    from seqrl.hub import from_pretrained
-    from seqrl.training import fit
+# the small DT diagnose trains on each (relabelled) dataset: its context is capped by the longest episode
+# and its return scale is the data's largest |return|
+DIAGNOSE_DT = DTConfig(embed_dim=64, n_layer=2, n_head=1, dropout=0.1, context_len=10)
+DIAGNOSE_TRAIN = dict(batch_size=128, lr=1e-3, weight_decay=1e-4)
+DIAGNOSE_WARMUP = 50  # warmup steps, at most a fifth of --steps
+MAX_EVAL_ENVS = 50
 
+
+def _train_dt(data: Episodes, out: Path, steps: int, seed: int, source: str) -> Any:
     longest = int(data.lengths.max())
     scale = float(max(1.0, np.abs(data.returns).max()))
-    model_cfg = DTConfig(embed_dim=64, n_layer=2, n_head=1, dropout=0.1, context_len=min(10, longest),
-                         return_scale=scale)
-    cfg = TrainConfig(dataset=source, out=str(out), steps=steps, seed=seed, batch_size=128, lr=1e-3,
-                      warmup_steps=min(50, steps // 5), checkpoint_every=steps, log_every=max(1, steps // 4),
-                      weight_decay=1e-4)
+    model_cfg = dataclasses.replace(DIAGNOSE_DT, context_len=min(DIAGNOSE_DT.context_len, longest),
+                                    return_scale=scale)
+    cfg = TrainConfig(dataset=source, out=str(out), steps=steps, seed=seed, warmup_steps=min(DIAGNOSE_WARMUP, steps // 5),
+                      checkpoint_every=steps, log_every=max(1, steps // 4), **DIAGNOSE_TRAIN)
     if (out / "checkpoints").exists():
-        import shutil
-
         shutil.rmtree(out)
     fit(cfg, model_cfg, data)
     return from_pretrained(str(out))
@@ -81,9 +93,7 @@ def _train_dt(data: Episodes, out: Path, steps: int, seed: int, source: str) -> 
 
 def _sweep(model: Any, env_id: str, env_kwargs: dict, targets: list[float], episodes: int, seed: int,
            lo: float, hi: float) -> dict[str, Any]:
-    from seqrl.evaluation.evaluate import evaluate
-
-    res = evaluate(model, env_id, targets, episodes=episodes, num_envs=min(50, episodes), seed=seed,
+    res = evaluate(model, env_id, targets, episodes=episodes, num_envs=min(MAX_EVAL_ENVS, episodes), seed=seed,
                    env_kwargs=env_kwargs)
     mean = np.array([r["mean_return"] for r in res])
     ideal = np.clip(np.asarray(targets), lo, hi)
@@ -94,12 +104,6 @@ def _sweep(model: Any, env_id: str, env_kwargs: dict, targets: list[float], epis
 
 
 def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
-    from seqrl.data.collect import collect
-    from seqrl.data.importers import load_source
-    from seqrl.diagnostics.oracle import oracle_return
-    from seqrl.diagnostics.relabel import expected_returns, luck_analysis, relabel
-    from seqrl.envs import env_max_steps, make_env
-
     if not cfg.env:
         raise SeqrlError("--env is required")
     methods = [m for m in cfg.relabel.split(",") if m and m != "none"]
@@ -131,8 +135,6 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
 
     exp = expected_returns(data, cfg.seed)
     luck = luck_analysis(data, exp)
-    from seqrl.hub import from_pretrained
-
     models = {"naive": from_pretrained(cfg.model) if cfg.model else _train_dt(data, out / "naive", cfg.steps,
                                                                               cfg.seed, source)}
     for m in methods:

@@ -17,6 +17,7 @@ from seqrl.data.spec import DataSpec
 from seqrl.evaluation.evaluate import evaluate
 
 ROW_KEYS = ("target", "seed", "mean", "std", "normalized_score", "episodes", "returns")
+SWEEP_SEED_STRIDE = 1_000_003  # sweep seed s resets episode i with s * stride + i: no two cells share an episode
 
 
 def sweep(model: torch.nn.Module, env_id: str, targets: list[float], seeds: list[int], episodes: int = 10,
@@ -32,7 +33,7 @@ def sweep(model: torch.nn.Module, env_id: str, targets: list[float], seeds: list
     with state.split_between_processes(cells) as mine:
         for target, seed in mine:
             (res,) = evaluate(model, env_id, [target], episodes=episodes, num_envs=num_envs,
-                              seed=seed * 1_000_003, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps,
+                              seed=seed * SWEEP_SEED_STRIDE, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps,
                               policy_options=policy_options)
             rows.append({"target": float(target), "seed": int(seed), "mean": res["mean_return"],
                          "std": res["std_return"], "normalized_score": res["normalized_score"],

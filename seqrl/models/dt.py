@@ -11,11 +11,19 @@ import torch.nn.functional as F
 from torch import nn
 
 from seqrl.data.spec import DataSpec
-from seqrl.data.windows import Batch
+from seqrl.data.windows import Batch, DataNeeds
 from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
-from seqrl.models.backbone import (SlidingCache, causal_mask, check_backbone, gpt2_backbone, gpt2_forward, gpt2_init,
-                                   gpt2_stream)
+from seqrl.models.backbone import (
+    SlidingCache,
+    causal_mask,
+    check_backbone,
+    gpt2_backbone,
+    gpt2_forward,
+    gpt2_init,
+    gpt2_stream,
+)
+from seqrl.models.base import HeadModel, HeadOutput
 
 
 @dataclass(frozen=True)
@@ -53,21 +61,15 @@ class DTConfig:
         if self.activation not in ACT2FN:
             raise SeqrlError(f"--activation {self.activation!r} unknown; e.g. relu, gelu, gelu_new, silu")
 
-
-@dataclass
-class HeadOutput:
-    """What every head's forward(batch) returns to the trainer."""
-
-    loss: torch.Tensor  # [] scalar
-    metrics: dict[str, torch.Tensor]  # scalars for logging
+    def data_needs(self) -> DataNeeds:
+        return DataNeeds(context_len=self.context_len)
 
 
-class DecisionTransformer(nn.Module):
+class DecisionTransformer(HeadModel):
     """The DT head. Takes raw observations/returns/actions; normalization lives in its buffers."""
 
     def __init__(self, cfg: DTConfig, spec: DataSpec):
-        super().__init__()
-        self.cfg, self.spec = cfg, spec
+        super().__init__(cfg, spec)
         h = cfg.embed_dim
         mean, std = spec.mean_std()
         self.register_buffer("state_mean", torch.from_numpy(mean), persistent=False)
@@ -170,7 +172,7 @@ class DecisionTransformer(nn.Module):
             loss = F.cross_entropy(pred[valid].float(), batch.actions[valid])
         else:
             loss = F.mse_loss(pred[valid].float(), self.units.to_unit(batch.actions)[valid])
-        return HeadOutput(loss=loss, metrics={"action_loss": loss.detach()})
+        return HeadOutput(loss=loss, metrics={})
 
     @torch.no_grad()
     def act(
@@ -206,75 +208,3 @@ class DecisionTransformer(nn.Module):
         if self.band is None:
             raise SeqrlError("streaming needs a model trained with --attention-band")
         return SlidingCache(self.gpt, batch, self.band, 3)
-
-
-class DTPolicy:
-    """Batched DT rollout state: the last K steps of each env slot, kept as shifting tensors.
-
-    Every act() recomputes the K-step window (exactly the computation the model was trained on); a
-    model trained with an attention band instead streams its tokens through a key/value cache (as
-    exact, and each token computed once), keeping only the previous action here.
-    The target starts at the commanded return and drops by each reward received.
-    """
-
-    def __init__(self, model: DecisionTransformer, num_envs: int):
-        self.model = model.eval()
-        self.n = num_envs
-        self.cache = model.new_cache(num_envs) if model.band is not None else None
-        # the window (recompute) or, when streaming, only the previous step's action (k = 1)
-        spec, k = model.spec, (model.cfg.context_len if self.cache is None else 1)
-        self.actions = torch.zeros((num_envs, k), dtype=torch.int64) if spec.discrete else torch.zeros(
-            num_envs, k, spec.act_dim)
-        if self.cache is None:
-            self.obs = torch.zeros(num_envs, k, spec.obs_dim)
-            self.rtg = torch.zeros(num_envs, k)
-            self.timesteps = torch.zeros(num_envs, k, dtype=torch.int64)
-            self.mask = torch.zeros(num_envs, k, dtype=torch.int64)
-        self.t = np.zeros(num_envs, dtype=np.int64)
-        self.target = np.zeros(num_envs)  # [num_envs] float64: each slot's return still to get
-
-    def buffers(self) -> tuple[torch.Tensor, ...]:
-        """The per-slot state: the window's obs, actions, rtg, timesteps, mask, or when streaming the actions only."""
-        return (self.actions,) if self.cache is not None else (self.obs, self.actions, self.rtg, self.timesteps,
-                                                                self.mask)
-
-    def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
-        """Start new episodes in `slots` ([M] indices) with commanded returns `targets` ([M])."""
-        slots = np.asarray(slots)
-        index = torch.as_tensor(slots)
-        for buf in self.buffers():
-            buf[index] = 0
-        self.t[slots] = 0
-        if self.cache is not None:
-            self.cache.clear(slots)
-        self.target[slots] = targets
-
-    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
-            goal: Optional[np.ndarray] = None) -> np.ndarray:
-        """obs: [M, obs_dim] current observations of `slots`; last_reward: [M] reward of the previous step.
-        DT is return-conditioned: an env's goal is ignored."""
-        every = len(slots) == self.n and bool((slots == np.arange(self.n)).all())
-        s = slice(None) if every else torch.as_tensor(slots)  # all slots: views, no gathers
-        first = self.t[slots] == 0
-        target = self.target[slots]
-        self.target[slots] = target = np.where(first, target, target - last_reward)
-        rtg = torch.from_numpy(target.astype(np.float32))
-        dev = self.model.state_mean.device  # buffers live on the CPU; the model may not
-        obs = torch.as_tensor(obs, dtype=torch.float32)
-        if self.cache is not None:  # only the new tokens: a_{t-1}, R_t, s_t
-            inputs = (self.actions[s, 0], obs, rtg, torch.from_numpy(self.t[slots]), torch.from_numpy(first))
-            action = self.model.act_streaming(self.cache, None if every else slots,
-                                              *(x.to(dev) for x in inputs)).cpu()
-            self.actions[s, 0] = action.to(self.actions.dtype)
-        else:  # the last K steps, shifted by one
-            for buf in self.buffers():
-                buf[s] = torch.roll(buf[s], -1, dims=1)
-            self.obs[s, -1] = obs
-            self.actions[s, -1] = 0
-            self.rtg[s, -1] = rtg
-            self.timesteps[s, -1] = torch.as_tensor(self.t[slots])
-            self.mask[s, -1] = 1
-            action = self.model.act(*(b[s].to(dev) for b in self.buffers())).cpu()
-            self.actions[s, -1] = action.to(self.actions.dtype)
-        self.t[slots] += 1
-        return action.numpy()

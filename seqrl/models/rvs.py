@@ -11,17 +11,19 @@ import math
 from dataclasses import dataclass, field
 from typing import Optional
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from seqrl.data.spec import DataSpec
 from seqrl.data.targets import average_reward_to_go
-from seqrl.data.windows import Batch
+from seqrl.data.windows import Batch, DataNeeds
 from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
-from seqrl.models.dt import HeadOutput
+from seqrl.models.base import HeadModel, HeadOutput
+
+CONDITIONINGS = ("reward", "goal", "none")
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian's learned log-std in the NLL
 
 
 @dataclass(frozen=True)
@@ -44,19 +46,19 @@ class RvSConfig:
             raise SeqrlError("--hidden-dim must be >= 1 and --n-layers >= 0")
         if not 0 <= self.dropout < 1:
             raise SeqrlError(f"--dropout must be in [0, 1); got {self.dropout}")
+        if self.conditioning not in CONDITIONINGS:
+            raise SeqrlError(f"conditioning must be one of {', '.join(CONDITIONINGS)}; got {self.conditioning!r}")
 
-    @property
-    def context_len(self) -> int:
-        """RvS sees one step: windows of length 1."""
-        return 1
+    def data_needs(self) -> DataNeeds:
+        """RvS sees one step (windows of length 1); RvS-G also a hindsight goal per window."""
+        return DataNeeds(context_len=1, hindsight_goals=self.conditioning == "goal")
 
 
-class RvSModel(nn.Module):
+class RvSModel(HeadModel):
+    """MLP policy: normalized observation and outcome in, mean unit action (or logits) out."""
+
     def __init__(self, cfg: RvSConfig, spec: DataSpec):
-        super().__init__()
-        if cfg.conditioning not in ("reward", "goal", "none"):
-            raise SeqrlError(f"conditioning must be reward, goal or none; got {cfg.conditioning!r}")
-        self.cfg, self.spec = cfg, spec
+        super().__init__(cfg, spec)
         mean, std = spec.mean_std()
         self.register_buffer("state_mean", torch.from_numpy(mean), persistent=False)
         self.register_buffer("state_std", torch.from_numpy(std), persistent=False)
@@ -102,6 +104,7 @@ class RvSModel(nn.Module):
         return out if self.spec.discrete else torch.tanh(out)
 
     def outcome_of(self, batch: Batch) -> Optional[torch.Tensor]:
+        """The outcome each window's last step is conditioned on: [B] average reward-to-go, [B, goal_dim] or None."""
         if self.cfg.conditioning == "reward":
             return average_reward_to_go(batch.returns_to_go[:, -1], batch.timesteps[:, -1], self.spec.longest_episode)
         if self.cfg.conditioning == "goal":
@@ -114,66 +117,15 @@ class RvSModel(nn.Module):
         out = self.logits(batch.observations[:, -1], self.outcome_of(batch))
         if self.spec.discrete:
             loss = F.cross_entropy(out.float(), batch.actions[:, -1])
-            return HeadOutput(loss=loss, metrics={"action_loss": loss.detach()})
+            return HeadOutput(loss=loss, metrics={})
         target = self.units.to_unit(batch.actions[:, -1])
-        log_std = self.log_std.clamp(-5.0, 2.0)
+        log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
         nll = (0.5 * ((target - out.float()) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)).sum(-1)
         mse = F.mse_loss(out.float().detach(), target)
-        return HeadOutput(loss=nll.mean(), metrics={"nll": nll.mean().detach(), "action_mse": mse})
+        return HeadOutput(loss=nll.mean(), metrics={"action_mse": mse})
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor, outcome: Optional[torch.Tensor]) -> torch.Tensor:
         """Deterministic action: the Gaussian mean in env units [B, act_dim], or the argmax [B]."""
         out = self.logits(observations, outcome)
         return out.argmax(-1) if self.spec.discrete else self.units.from_unit(out)
-
-
-class RvSPolicy:
-    """Rollout state of an RvS/BC policy over env slots.
-
-    RvS-R: the remaining target drops by each reward received and w = remaining / (H - t); with
-    hold_target the paper's constant form w = target / H is used instead. RvS-G: a fixed goal.
-    """
-
-    def __init__(self, model: RvSModel, num_envs: int, hold_target: bool = False, goal: Optional[list[float]] = None):
-        self.model = model.eval()
-        self.hold_target = hold_target
-        self.remaining = np.zeros(num_envs)
-        self.initial = np.zeros(num_envs)
-        self.t = np.zeros(num_envs, dtype=np.int64)
-        self.goal = None
-        if model.cfg.conditioning == "goal":
-            if goal is not None and len(goal) not in (len(model.goal_index), model.spec.goal_dim or model.spec.obs_dim):
-                raise SeqrlError(f"--goal has {len(goal)} values; this model's goals have {len(model.goal_index)}")
-            self.goal = None if goal is None else torch.tensor(goal, dtype=torch.float32)
-
-    def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
-        self.remaining[slots] = targets
-        self.initial[slots] = targets
-        self.t[slots] = 0
-
-    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
-            goal: Optional[np.ndarray] = None) -> np.ndarray:
-        """RvS-G takes --goal if given, else the env's desired goal."""
-        first = self.t[slots] == 0
-        self.remaining[slots] = np.where(first, self.remaining[slots], self.remaining[slots] - last_reward)
-        horizon = self.model.spec.longest_episode
-        outcome = None
-        if self.model.cfg.conditioning == "reward":
-            if self.hold_target:
-                w = self.initial[slots] / horizon
-            else:
-                w = average_reward_to_go(self.remaining[slots], self.t[slots], horizon)
-            outcome = torch.as_tensor(w, dtype=torch.float32)
-        elif self.model.cfg.conditioning == "goal":
-            if self.goal is not None:
-                outcome = self.goal.expand(len(slots), -1)
-            elif goal is not None:
-                outcome = torch.as_tensor(goal, dtype=torch.float32)
-            else:
-                raise SeqrlError("an rvs-g model needs a goal: this env has none, so pass --goal with one value "
-                                 "per goal dimension")
-        self.t[slots] += 1
-        dev = self.model.state_mean.device
-        return self.model.act(torch.as_tensor(obs, dtype=torch.float32).to(dev),
-                              None if outcome is None else outcome.to(dev)).cpu().numpy()

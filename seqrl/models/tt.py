@@ -7,13 +7,12 @@ bins have their own embeddings; the output layer is one linear map per predicted
 of a position are the N bins of the column that comes next. As in the paper's code, value tokens are
 never attended to as keys (the planner fills them with a placeholder in the real context).
 
-Planning (beam search) lives beside the model in `seqrl.planning`; this module only runs the GPT.
+Planning (beam search) lives beside the model in `seqrl.policies.tt`; this module only runs the GPT.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Optional
 
 import torch
 import torch.nn.functional as F
@@ -21,15 +20,47 @@ from torch import nn
 
 from seqrl.data.spec import DataSpec
 from seqrl.data.tokenizers import Discretizer
-from seqrl.data.windows import Batch, FlatEpisodes
+from seqrl.data.windows import Batch, DataNeeds, FlatEpisodes
 from seqrl.errors import SeqrlError
 from seqrl.models.backbone import check_backbone, gpt2_backbone, gpt2_extend, gpt2_forward, gpt2_init
-from seqrl.models.dt import HeadOutput
+from seqrl.models.base import HeadModel, HeadOutput
 
 
 @dataclass(frozen=True)
-class TTConfig:
-    """Trajectory Transformer hyperparameters and its planner's defaults (the paper's gym settings)."""
+class PlannerConfig:
+    """The beam-search planner's settings (the TT paper's gym defaults). Saved with a TT model; every field
+    can be overridden at evaluation (`seqrl eval --beam-width ...`)."""
+
+    beam_width: int = 128
+    """Planner: beams kept after each imagined step."""
+    horizon: int = 15
+    """Planner: imagined steps per plan."""
+    n_expand: int = 2
+    """Planner: action samples per beam and step."""
+    plan_context: int = 5
+    """Planner: previous real transitions kept as context (0: the current observation only)."""
+    plan_window: int = 5
+    """Planner: the model sees at most plan_window * D - 1 tokens, cropped by whole transitions (the paper's rule; a plan that fits, plan_context + horizon <= plan_window, never moves the window and caches best)."""
+    k_obs: int = 1
+    """Planner: observation tokens drawn from the top-k bins (1: greedy)."""
+    k_act: int = 0
+    """Planner: action tokens drawn from the top-k bins (0: no top-k filter)."""
+    cdf_act: float = 0.6
+    """Planner: drop the least likely action bins that together hold this much probability (0: none)."""
+
+    def __post_init__(self) -> None:
+        for name in ("beam_width", "horizon", "n_expand", "plan_window", "k_obs"):
+            if getattr(self, name) < 1:
+                raise SeqrlError(f"--{name.replace('_', '-')} must be >= 1; got {getattr(self, name)}")
+        if self.plan_context < 0 or self.k_act < 0:
+            raise SeqrlError(f"--plan-context and --k-act must be >= 0; got {self.plan_context}, {self.k_act}")
+        if not 0 <= self.cdf_act < 1:
+            raise SeqrlError(f"--cdf-act must lie in [0, 1); got {self.cdf_act}")
+
+
+@dataclass(frozen=True)
+class TTConfig(PlannerConfig):
+    """Trajectory Transformer hyperparameters (the paper's gym settings) and its planner's defaults."""
 
     embed_dim: int = 128
     """Width of the token embeddings and of the transformer."""
@@ -40,7 +71,7 @@ class TTConfig:
     dropout: float = 0.1
     """Dropout on embeddings and residuals."""
     attn_dropout: float = 0.1
-    """Dropout on attention probabilities (0 lets CPU attention run fused: about 2x faster training)."""
+    """Dropout on attention probabilities (0 lets CPU attention run its fused kernel)."""
     context_len: int = 10
     """Transitions per training sequence (D tokens each)."""
     num_bins: int = 100
@@ -57,49 +88,39 @@ class TTConfig:
     """Cross-entropy weight of reward tokens."""
     value_weight: float = 1.0
     """Cross-entropy weight of value tokens."""
-    beam_width: int = 128
-    """Planner: beams kept after each imagined step."""
-    horizon: int = 15
-    """Planner: imagined steps per plan."""
-    n_expand: int = 2
-    """Planner: action samples per beam and step."""
-    plan_context: int = 5
-    """Planner: previous real transitions kept as context (0: the current observation only)."""
-    plan_window: int = 5
-    """Planner: the model sees at most plan_window * D - 1 tokens, cropped by whole transitions (the paper's rule;
-    a plan that fits, plan_context + horizon <= plan_window, never moves the window and caches best)."""
-    k_obs: int = 1
-    """Planner: observation tokens drawn from the top-k bins (1: greedy)."""
-    k_act: int = 0
-    """Planner: action tokens drawn from the top-k bins (0: no top-k filter)."""
-    cdf_act: float = 0.6
-    """Planner: drop the least likely action bins that together hold this much probability (0: none)."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         check_backbone(self.embed_dim, self.n_head, self.dropout)
-        for name in ("n_layer", "context_len", "num_bins", "beam_width", "horizon", "n_expand", "plan_window",
-                     "k_obs"):
+        for name in ("n_layer", "context_len", "num_bins"):
             if getattr(self, name) < 1:
                 raise SeqrlError(f"--{name.replace('_', '-')} must be >= 1; got {getattr(self, name)}")
-        if self.plan_window > self.context_len or self.plan_context < 0:
-            raise SeqrlError(f"--plan-window ({self.plan_window}) cannot exceed --context-len ({self.context_len}), "
-                             f"and --plan-context ({self.plan_context}) must be >= 0")
+        if self.plan_window > self.context_len:
+            raise SeqrlError(f"--plan-window ({self.plan_window}) cannot exceed --context-len ({self.context_len})")
         if self.discretization not in ("quantile", "uniform"):
             raise SeqrlError(f"--discretization must be quantile or uniform; got {self.discretization!r}")
-        if not (0 <= self.attn_dropout < 1 and 0 <= self.cdf_act < 1 and 0 < self.discount <= 1):
-            raise SeqrlError("--attn-dropout and --cdf-act must lie in [0, 1), --discount in (0, 1]")
-        if self.k_act < 0 or min(self.action_weight, self.reward_weight, self.value_weight) < 0:
-            raise SeqrlError("--k-act and the loss weights must be >= 0")
+        if not 0 <= self.attn_dropout < 1:
+            raise SeqrlError(f"--attn-dropout must lie in [0, 1); got {self.attn_dropout}")
+        if not 0 < self.discount <= 1:
+            raise SeqrlError(f"--discount must lie in (0, 1]; got {self.discount}")
+        if min(self.action_weight, self.reward_weight, self.value_weight) < 0:
+            raise SeqrlError("the loss weights --action-weight, --reward-weight, --value-weight must be >= 0")
+
+    def data_needs(self) -> DataNeeds:
+        """Windows of context_len transitions, with discounted values (the termination penalty included)."""
+        return DataNeeds(context_len=self.context_len, discount=self.discount,
+                         termination_penalty=self.termination_penalty)
 
 
-class TrajectoryTransformer(nn.Module):
+class TrajectoryTransformer(HeadModel):
+    """The TT head: per-column bin embeddings, a GPT-2 stack and one output layer per predicted column."""
+
     def __init__(self, cfg: TTConfig, spec: DataSpec):
-        super().__init__()
         if spec.discrete:
             raise SeqrlError("--algo tt needs continuous actions (the data has discrete ones)")
-        self.cfg, self.spec = cfg, spec
+        super().__init__(cfg, spec)
         d, n, h = self.transition_dim, cfg.num_bins, cfg.embed_dim
-        # the discretizer, fitted on the training data by fit_tokenizer() and saved with the weights
+        # the discretizer, fitted on the training data by prepare() and saved with the weights
         self.register_buffer("bin_edges", torch.zeros(d, n + 1, dtype=torch.float64))
         self.register_buffer("bin_centres", torch.zeros(d, n, dtype=torch.float64))
         self.embed_token = nn.Embedding(d * n, h)  # column j's bin b is row j * N + b
@@ -121,7 +142,7 @@ class TrajectoryTransformer(nn.Module):
     def discretizer(self) -> Discretizer:
         return Discretizer(self.bin_edges, self.bin_centres, self.cfg.discretization)
 
-    def fit_tokenizer(self, flat: FlatEpisodes) -> None:
+    def prepare(self, flat: FlatEpisodes) -> None:
         """Fit the per-column bins on every transition of the training data."""
         if flat.values is None or (flat.discount, flat.termination_penalty) != (self.cfg.discount,
                                                                             self.cfg.termination_penalty):

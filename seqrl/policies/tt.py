@@ -1,4 +1,4 @@
-"""Beam-search planning with a Trajectory Transformer (the paper's form), beside the model, not in it.
+"""Trajectory Transformer rollout policy: the paper's beam-search planner, beside the model, not in it.
 
 Per env step: copy the real context into `beam_width` beams; for each of `horizon` imagined steps,
 expand every beam `n_expand` times, sample its action tokens (bins filtered by `cdf_act` / `k_act`),
@@ -10,46 +10,24 @@ All beams of all envs run in one batched forward per token. The model sees a win
 plan_window * D - 1 tokens, cropped by whole transitions as the sequence grows (the paper's rule).
 `TokenWindow` runs it with a key/value cache: it feeds only the new token while the window start stays
 put and recomputes the window in one batched pass when it moves, so the cached path computes exactly
-what the uncached one (`use_cache=False`: the full GPT-2 forward over the whole window every token)
-computes. With the paper's window (W = 5 transitions) the window moves once per imagined transition, and an exact
-cache must then recompute it: per transition the uncached path runs D window forwards, the cached one a
-window forward and D - 1 one-token steps, so the cache gains about D (16 for Hopper) at most.
+what the uncached one (`use_cache=False`: the full forward over the whole window every token) computes.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import torch
 
-from seqrl.data.collect import EpisodeSeeded
-from seqrl.models.tt import KVBuffer, TrajectoryTransformer
+from seqrl.models.tt import KVBuffer, TrajectoryTransformer, TTConfig
+from seqrl.policies.base import EpisodeSeeded
 
 
-@dataclass(frozen=True)
-class PlanSettings:
-    """The planner's knobs; defaults come from the model's config, overridable at evaluation."""
-
-    beam_width: int
-    horizon: int
-    n_expand: int
-    plan_context: int
-    plan_window: int
-    k_obs: int
-    k_act: int
-    cdf_act: float
-    discount: float
-
-    @classmethod
-    def of(cls, model: TrajectoryTransformer, **overrides: Optional[int]) -> "PlanSettings":
-        """The model's saved settings with the given (not None) overrides, validated like the config."""
-        cfg = model.cfg
-        given = {k: v for k, v in overrides.items() if v is not None}
-        checked = dataclasses.replace(cfg, **given)  # raises SeqrlError on a bad override; cfg is not changed
-        return cls(**{f.name: getattr(checked, f.name) for f in dataclasses.fields(cls)})
+def planner_settings(model: TrajectoryTransformer, **overrides: Any) -> TTConfig:
+    """The model's saved planner settings with the given (not None) overrides, validated like the config."""
+    return dataclasses.replace(model.cfg, **{k: v for k, v in overrides.items() if v is not None})
 
 
 class TokenWindow:
@@ -127,7 +105,7 @@ def draw(probs: torch.Tensor, uniforms: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def beam_plan(model: TrajectoryTransformer, prefix: torch.Tensor, first: torch.Tensor, settings: PlanSettings,
+def beam_plan(model: TrajectoryTransformer, prefix: torch.Tensor, first: torch.Tensor, settings: TTConfig,
               rngs: list[np.random.Generator], use_cache: bool = True) -> torch.Tensor:
     """Plan for E envs at once.
 
@@ -190,13 +168,12 @@ class TTPolicy(EpisodeSeeded):
     never attended to). TT maximizes return: the commanded target is not used.
     """
 
-    def __init__(self, model: TrajectoryTransformer, num_envs: int, beam_width: Optional[int] = None,
-                 horizon: Optional[int] = None, n_expand: Optional[int] = None, plan_context: Optional[int] = None,
-                 plan_window: Optional[int] = None, use_cache: bool = True, seed: int = 0):
+    def __init__(self, model: TrajectoryTransformer, num_envs: int, use_cache: bool = True, seed: int = 0,
+                 **planner: Any):
+        """planner: PlannerConfig fields overriding the model's saved settings (None: keep the saved one)."""
         super().__init__(seed)
         self.model = model.eval()
-        self.settings = PlanSettings.of(model, beam_width=beam_width, horizon=horizon, n_expand=n_expand,
-                                        plan_context=plan_context, plan_window=plan_window)
+        self.settings = planner_settings(model, **planner)
         self.use_cache = use_cache
         spec = model.spec
         self.context: list[list[torch.Tensor]] = [[] for _ in range(num_envs)]  # per slot: [D] token rows

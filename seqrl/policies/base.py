@@ -1,4 +1,4 @@
-"""The Policy interface every head (and every behaviour policy for `seqrl collect`) implements.
+"""The Policy interface every head's policy (and every behaviour policy for `seqrl collect`) implements.
 
 Policies are batched over env slots: the rollout passes the indices of the slots it steps.
 """
@@ -19,3 +19,17 @@ class Policy(Protocol):
             goal: Optional[np.ndarray] = None) -> np.ndarray:
         """obs [M, obs_dim] and the reward of each slot's previous step ([M]; ignored at an episode's
         first step) -> actions [M, act_dim] (or [M] ints). Goal envs also pass their desired goals [M, goal_dim]."""
+
+
+class EpisodeSeeded:
+    """Per-slot generators reseeded from (seed, episode index) at each reset, so a policy's randomness does
+    not depend on --num-envs or on the order in which slots finish."""
+
+    def __init__(self, seed: int):
+        self.seed = seed
+        self.rngs: dict[int, np.random.Generator] = {}
+
+    def reset(self, targets: np.ndarray, slots: np.ndarray, episodes: Optional[np.ndarray] = None) -> None:
+        for j, slot in enumerate(slots):
+            ep = int(episodes[j]) if episodes is not None else int(slot)
+            self.rngs[int(slot)] = np.random.default_rng([self.seed, ep])

@@ -1,0 +1,67 @@
+"""Behaviour policies for `seqrl collect`: uniform random and scripted experts, optionally noisy.
+
+All implement the Policy interface, so collection is a recorded rollout.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from seqrl.errors import SeqrlError
+from seqrl.policies.base import EpisodeSeeded
+from seqrl.policies.experts import EXPERTS
+
+
+class RandomPolicy(EpisodeSeeded):
+    """Uniform samples from a Box or Discrete action space."""
+
+    def __init__(self, action_space: Any, seed: int):
+        super().__init__(seed)
+        self.space = action_space
+
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
+            goal: Optional[np.ndarray] = None) -> np.ndarray:
+        if hasattr(self.space, "n"):
+            return np.array([self.rngs[int(s)].integers(self.space.n) for s in slots])
+        return np.stack([self.rngs[int(s)].uniform(self.space.low, self.space.high).astype(self.space.dtype)
+                         for s in slots])
+
+
+class ScriptedPolicy(EpisodeSeeded):
+    """A scripted controller, optionally with Gaussian action noise of std `noise` clipped to the bounds."""
+
+    def __init__(self, controller: Callable[..., np.ndarray], action_space: Any, noise: float, seed: int,
+                 gain: float = 1.0):
+        super().__init__(seed)
+        self.controller, self.noise, self.gain = controller, noise, gain
+        self.low, self.high = action_space.low, action_space.high
+
+    def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
+            goal: Optional[np.ndarray] = None) -> np.ndarray:
+        a = self.controller(obs, goal=goal, gain=self.gain)
+        if self.noise > 0:
+            a = a + np.stack([self.rngs[int(s)].normal(0.0, self.noise, size=a.shape[1:]) for s in slots])
+        return np.clip(a, self.low, self.high).astype(np.float32)
+
+
+def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int,
+                          expert_gain: float = 1.0) -> Any:
+    """Parse --policy random|expert|expert:NOISE_STD into a behaviour policy (model:DIR is seqrl.evaluation.collect's)."""
+    kind, _, arg = spec.partition(":")
+    if kind == "random" and not arg:
+        return RandomPolicy(env.action_space, seed)
+    if kind == "expert":
+        if env_id not in EXPERTS:
+            raise SeqrlError(f"no scripted expert for {env_id}; experts exist for {', '.join(EXPERTS)}")
+        try:
+            noise = float(arg) if arg else 0.0
+        except ValueError:
+            raise SeqrlError(f"--policy expert:NOISE_STD needs a number, got {arg!r}") from None
+        if noise < 0:
+            raise SeqrlError(f"--policy expert:NOISE_STD must be >= 0, got {noise}")
+        if expert_gain <= 0:
+            raise SeqrlError(f"--expert-gain must be > 0, got {expert_gain}")
+        return ScriptedPolicy(EXPERTS[env_id](env), env.action_space, noise, seed, expert_gain)
+    raise SeqrlError(f"unknown --policy {spec!r}; use random, expert, expert:NOISE_STD or model:DIR")

@@ -1,0 +1,1 @@
+"""The one trainer (`trainer.fit`), its checkpoints and its optimizer schedule."""

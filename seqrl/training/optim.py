@@ -1,0 +1,29 @@
+"""The optimizer's parameter groups and the learning-rate schedule."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch
+
+from seqrl.config import TrainConfig
+
+COSINE_FLOOR = 0.1  # the cosine schedule decays to this fraction of --lr at --steps
+
+
+def lr_factor(step: int, cfg: TrainConfig) -> float:
+    """Multiplier of --lr after `step` optimizer steps: linear warmup, then constant or cosine to COSINE_FLOOR."""
+    if cfg.warmup_steps and step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "constant":
+        return 1.0
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps))
+    return COSINE_FLOOR + (1 - COSINE_FLOOR) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    """Decay matrices and embeddings (ndim >= 2); leave biases and LayerNorm weights alone."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    return [{"params": [p for p in params if p.ndim >= 2], "weight_decay": weight_decay},
+            {"params": [p for p in params if p.ndim < 2], "weight_decay": 0.0}]
