@@ -1,4 +1,5 @@
-# Two entry points: `make demo` (set up, then collect -> train -> evaluate on Reacher-v5) and `make test`.
+# Two entry points: `make demo` (set up, then collect -> train -> evaluate on Reacher-v5) and `make test`
+# (`make test-fast`: the quick subset; `make lint`: ruff).
 # Both create .venv on first use; torch comes from the CPU wheel (torch==2.13.0), never a CUDA download.
 PYTHON ?= python3
 VENV ?= .venv
@@ -32,4 +33,11 @@ demo: $(VENV)/.installed
 test: $(VENV)/.installed
 	$(PY) -m pytest -q tests
 
-.PHONY: install demo test
+# the quick subset (no multi-process, TT command-line or diagnose end-to-end runs)
+test-fast: $(VENV)/.installed
+	$(PY) -m pytest -q -m "not slow" tests
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check seqrl tests bench train.py eval.py
+
+.PHONY: install demo test test-fast lint

@@ -29,7 +29,6 @@ from common import (  # noqa: E402
     dt_forward_flops,
     dt_stream_flops,
     gemm_gflops,
-    hf_decision_transformer,
     machine,
     peak_rss_mb,
     write_json,
@@ -39,6 +38,7 @@ from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.evaluation.rollout import rollout  # noqa: E402
 from seqrl.hub import from_pretrained  # noqa: E402
 from seqrl.models.dt import DecisionTransformer, DTConfig
+from seqrl.models.transformers_dt import to_transformers  # noqa: E402
 from seqrl.policies.dt import DTStreamPolicy, dt_policy  # noqa: E402
 
 
@@ -94,26 +94,6 @@ def hf_blog_loop(model, env_id: str, episodes: int, target: float, mean, std, sc
     return steps / total, env_time / total, steps, returns
 
 
-def copy_weights(seqrl_model: DecisionTransformer, hf) -> None:
-    """Put seqrl's DT weights into the HF model (same architecture) so both act alike."""
-    sd = seqrl_model.state_dict()
-    hf_sd = hf.state_dict()
-    mapping = {"embed_timestep": "embed_timestep", "embed_return": "embed_return", "embed_state": "embed_state",
-               "embed_action": "embed_action", "embed_ln": "embed_ln", "predict_action": "predict_action.0"}
-    new = {}
-    for k, v in sd.items():
-        head, _, rest = k.partition(".")
-        if head == "gpt":
-            name = "encoder." + rest
-        else:
-            name = f"{mapping[head]}.{rest}"
-        if name in hf_sd and hf_sd[name].shape == v.shape:
-            new[name] = v
-        elif name == "encoder.wpe.weight":  # HF keeps 1024 positions, seqrl 3K; both use position 0 only
-            new[name] = torch.cat([v, hf_sd[name][len(v):]])
-    hf.load_state_dict(new, strict=False)
-
-
 def policy_history(model: DecisionTransformer, env_id: str, num_envs: int, steps: int) -> tuple[torch.Tensor, ...]:
     """Roll num_envs envs `steps` steps with dt_policy, commanded 3600 (envs that fall keep stepping: the
     histories stay valid inputs).  -> observations [E, T, obs_dim], targets [E, T], actions [E, T, act_dim]"""
@@ -126,7 +106,8 @@ def policy_history(model: DecisionTransformer, env_id: str, num_envs: int, steps
     for _ in range(steps):
         action = policy.act(obs, reward, slots)
         o.append(torch.as_tensor(obs, dtype=torch.float32))
-        r.append(torch.from_numpy(policy.targets.target).float())  # R_t, as the policy fed it (it drops at the next act)
+        # R_t, as the policy fed it (it drops at the next act)
+        r.append(torch.from_numpy(policy.targets.target).float())
         a.append(torch.as_tensor(action, dtype=torch.float32))
         out = [e.step(x) for e, x in zip(envs, action)]
         obs, reward = np.stack([x[0] for x in out]), np.array([x[1] for x in out])
@@ -250,8 +231,7 @@ def main() -> None:
     else:
         torch.manual_seed(0)
         banded = DecisionTransformer(DTConfig(attention_band=20, context_len=60), spec).eval()
-    hf = hf_decision_transformer(spec.obs_dim, spec.act_dim, spec.max_ep_len).eval()
-    copy_weights(model, hf)
+    hf = to_transformers(model)
     mean, std = (torch.tensor(x, dtype=torch.float32) for x in (spec.state_mean, spec.state_std))
     target = 3600.0
 
@@ -309,7 +289,8 @@ def main() -> None:
     st = result["seqrl_streamed"]
     print(f"{f'seqrl ({n} envs, banded, KV stream)':<36} {stream_rate:>12.0f} "
           f"{100 * st['env_step_share']:>16.0f}%")
-    print(f"per env step: policy and loop {st['policy_us_per_env_step']:.0f} us, env.step {st['env_us_per_env_step']:.0f} us, "
+    print(f"per env step: policy and loop {st['policy_us_per_env_step']:.0f} us, "
+          f"env.step {st['env_us_per_env_step']:.0f} us, "
           f"{st['model_mflop_per_env_step']:.1f} MFLOP (stream); policy and loop "
           f"{result['seqrl']['policy_us_per_env_step']:.0f} us (recompute)")
     cp, one = st["call_profile"], st["call_profile_1_env"]
@@ -318,13 +299,16 @@ def main() -> None:
           f"{st['model_mflop_per_env_step'] * cp['num_envs']:.0f} MFLOP at the GEMM rate: "
           f"{st['model_mflop_per_env_step'] * cp['num_envs'] / gemm * 1e3:.0f} us")
     steady = cp["us_per_call"] / cp["num_envs"]
-    print(f"the rollout's calls step {st['mean_envs_per_call']:.1f} envs on average (the last episodes run with fewer); "
+    print(f"the rollout's calls step {st['mean_envs_per_call']:.1f} envs on average "
+          "(the last episodes run with fewer); "
           f"with all {cp['num_envs']} stepping, {steady:.0f} us of policy per env step against "
-          f"{st['env_us_per_env_step']:.0f} us in env.step: {100 * st['env_us_per_env_step'] / (st['env_us_per_env_step'] + steady):.0f}% in env.step")
+          f"{st['env_us_per_env_step']:.0f} us in env.step: "
+          f"{100 * st['env_us_per_env_step'] / (st['env_us_per_env_step'] + steady):.0f}% in env.step")
     print(f"speedup: recompute {result['recompute_speedup_vs_hf_loop']:.1f}x, stream {st['speedup_vs_hf_loop']:.1f}x"
           f"   peak RSS {result['peak_rss_mb']:.0f} MB")
     print(f"stream vs recomputing its {st['context_len']}-step training window: actions differ by up to "
-          f"{st['exactness']['max_action_diff']:.1e} ({st['exactness']['envs']} envs x {st['exactness']['steps']} steps)")
+          f"{st['exactness']['max_action_diff']:.1e} "
+          f"({st['exactness']['envs']} envs x {st['exactness']['steps']} steps)")
     print(f"exact recompute: {flops / 1e6:.0f} MFLOP per env step at {result['seqrl']['model_gflops']:.0f} GFLOP/s "
           f"(256x256 GEMM: {gemm:.0f}); at GEMM rate with nothing else: {ceiling:.0f} env steps/s = "
           f"{result['exact_ceiling_speedup']:.1f}x")

@@ -141,9 +141,11 @@ def main() -> None:
               f"{str(same):>9} {100 * share:>13.0f}%", flush=True)
     gap = logit_gap(model)
     print(f"largest |logit difference| cached vs uncached over 3 sliding-window transitions: {gap:.1e}")
-    write_json(args.json, {"machine": machine(), "max_logit_difference": gap, "model": args.model or "random weights (paper size, context 5)",
+    write_json(args.json, {"machine": machine(), "max_logit_difference": gap,
+                           "model": args.model or "random weights (paper size, context 5)",
                            "n_expand": model.cfg.n_expand, "plan_window": model.cfg.plan_window,
-                           "transition_dim": model.transition_dim, "threads": args.threads, "settings": rows, "peak_rss_mb": peak_rss_mb()})
+                           "transition_dim": model.transition_dim, "threads": args.threads, "settings": rows,
+                           "peak_rss_mb": peak_rss_mb()})
 
 
 if __name__ == "__main__":

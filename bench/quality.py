@@ -48,8 +48,9 @@ EVAL = {  # head -> extra seqrl eval options
 
 
 def run_logged(command: list[str], log: Path) -> float:
-    """Run a seqrl command with its output in `log` (named after the subcommand); its CPU seconds (user + system), which, unlike the wall
-    time, do not grow when other runs share the cores. Exits with the log's last line if it fails."""
+    """Run a seqrl command with its output in `log` (named after the subcommand); its CPU seconds (user +
+    system), which, unlike the wall time, do not grow when other runs share the cores. Exits with the log's
+    last line if it fails."""
     with open(log, "w") as f:
         proc = subprocess.Popen(command, stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
         _, status, usage = os.wait4(proc.pid, 0)  # reaps the child, with its own resource usage

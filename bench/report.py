@@ -1,6 +1,6 @@
-"""Regenerate the README's Results section from bench/results/*.json (no hand-typed numbers).
+"""Regenerate the result tables from bench/results/*.json (no hand-typed numbers).
 
-    python bench/report.py            # rewrites the block between the results markers in README.md
+    python bench/report.py     # the full tables in docs/results.md, the summary table in README.md
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, ROOT, train_minutes  # noqa: E402
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
+SUMMARY_START, SUMMARY_END = "<!-- summary:start -->", "<!-- summary:end -->"
+SUMMARY_HEADS = {"bc": "BC", "bc10": "10%BC", "rvs-r": "RvS-R", "dt": "DT", "tt": "TT", "hf-dt": "peer: HF DT"}
 
 
 def load(name: str):
@@ -27,10 +29,12 @@ def fmt_machine(m: dict) -> str:
 
 
 HEAD_LABELS = {
-    "dt": "seqrl DT (windows start at the drawn step: the default)", "dt-end": "seqrl DT, `--window-anchor end` (earlier forward)",
+    "dt": "seqrl DT (windows start at the drawn step: the default)",
+    "dt-end": "seqrl DT, `--window-anchor end` (earlier forward)",
     "dt-gpt2model": "seqrl DT, earlier forward (transformers GPT2Model's, torch dropout)",
     "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
-    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; medium-replay seed 0 trained with the earlier forward)", "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
+    "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; medium-replay seed 0 trained with the earlier forward)",
+    "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
     "bc10": "seqrl 10%BC",
     "dt-band": "seqrl DT, `--attention-band 20 --context-len 60 --batch-size 22` (evaluated by KV stream)",
 }
@@ -84,7 +88,8 @@ def relative(path: str) -> str:
 
 def plan_section(plan: dict) -> list[str]:
     out = [f"`python bench/plan_throughput.py --model MODEL` ({fmt_machine(plan['machine'])}, {plan['threads']} "
-           f"thread, TT `{relative(plan['model'])}`, n_expand {plan['n_expand']}, window {plan['plan_window']} transitions, "
+           f"thread, TT `{relative(plan['model'])}`, n_expand {plan['n_expand']}, "
+           f"window {plan['plan_window']} transitions, "
            "Hopper-v5, one env, planning the same states both ways):", "",
            "| beam | horizon | context transitions | cached ms / env step | uncached ms / env step | speedup | "
            "same actions | cached time in window recomputes |", "|---|---|---|---|---|---|---|---|"]
@@ -99,7 +104,8 @@ def plan_section(plan: dict) -> list[str]:
                 "by a whole transition once per imagined transition, and then every token's position and visible "
                 "set change: any exact cache recomputes the window there, for every beam. Per transition the "
                 f"uncached path runs {d} window forwards and the cached one at least one, so the gain is about "
-                f"{d}x at most, even if its one-token steps were free. Those steps are not free: at one query per beam they "
+                f"{d}x at most, even if its one-token steps were free. "
+                "Those steps are not free: at one query per beam they "
                 "read every cached key and value of every block, and run the small per-token GEMMs, the rest of "
                 "the cached time in the table. Where the window never moves (the last row, the setting "
                 "`bench/quality.py` plans with), they are nearly the whole cost: only the prefix is a window forward."]
@@ -169,7 +175,8 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                         f"{cp['us_per_call']:.0f} us and makes {cp['torch_calls_per_call']} PyTorch calls (functions "
                         f"and tensor methods, indexing included: {cp['us_per_torch_call']:.1f} us each), while its "
                         f"{st['model_mflop_per_env_step'] * cp['num_envs']:.0f} MFLOP would take "
-                        f"{st['model_mflop_per_env_step'] * cp['num_envs'] / ev['gemm_256_gflops'] * 1e3:.0f} us at the "
+                        f"{st['model_mflop_per_env_step'] * cp['num_envs'] / ev['gemm_256_gflops'] * 1e3:.0f} "
+                        "us at the "
                         f"GEMM rate; for 1 env the call takes {one['us_per_call']:.0f} us. So a call costs mostly "
                         f"per-call overhead. With all {cp['num_envs']} envs stepping that is {steady:.0f} us per "
                         f"env step against {env_us:.0f} us in `env.step`: {100 * env_us / (env_us + steady):.0f}% of "
@@ -181,7 +188,8 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
             sq = ev["seqrl"]
             out += ["", f"The exact window costs {sq['model_mflop_per_env_step']:.0f} MFLOP per env step, run at "
                     f"{sq['model_gflops']:.0f} GFLOP/s (a 256x256 GEMM: {ev['gemm_256_gflops']:.0f}). Even at the "
-                    f"GEMM rate with no other cost, recomputing the window would reach {ev['exact_ceiling_env_steps_per_s']:.0f}"
+                    "GEMM rate with no other cost, recomputing the window would reach "
+                    f"{ev['exact_ceiling_env_steps_per_s']:.0f}"
                     f" env steps/s, {ev['exact_ceiling_speedup']:.1f}x the HF loop."]
         cand = ev.get("fast_path_candidates")
         if cand:
@@ -206,8 +214,38 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
     return out
 
 
+def summary_table(q: dict) -> list[str]:
+    """One row per dataset, one column per head: the (steps) cell with the most seeds, then the most steps."""
+    rows = q["rows"]
+    datasets = sorted({r["dataset"] for r in rows})
+    out = ["| dataset | " + " | ".join(SUMMARY_HEADS.values()) + " |", "|---|" + "---|" * len(SUMMARY_HEADS)]
+    for d in datasets:
+        cells = []
+        for head in SUMMARY_HEADS:
+            by_steps: dict[int, list[float]] = {}
+            for r in rows:
+                if r["dataset"] == d and r["head"] == head:
+                    by_steps.setdefault(r["steps"], []).append(r["normalized_score"])
+            if not by_steps:
+                cells.append("-")
+                continue
+            steps = max(by_steps, key=lambda k: (len(by_steps[k]), k))
+            x = np.array(by_steps[steps])
+            cells.append(f"{x.mean():.1f} +/- {x.std():.1f} ({len(x)}, {steps // 1000}k)")
+        out.append(f"| {d} | " + " | ".join(cells) + " |")
+    return out + ["", "(seeds, training steps) in brackets."]
+
+
+def replace_block(path: Path, start: str, end: str, lines: list[str]) -> None:
+    text = path.read_text()
+    if start not in text or end not in text:
+        raise SystemExit(f"{path} has no {start} ... {end} block")
+    head, rest = text.split(start, 1)
+    path.write_text(head + "\n".join([start, *lines, end]) + rest.split(end, 1)[1])
+
+
 def main() -> None:
-    lines = [START, ""]
+    lines = [""]
     q = load("quality")
     if q:
         lines += quality_section(q)
@@ -215,15 +253,10 @@ def main() -> None:
     plan = load("plan_throughput")
     if plan:
         lines += plan_section(plan)
-    lines.append(END)
-    readme = ROOT / "README.md"
-    text = readme.read_text()
-    if START not in text or END not in text:
-        raise SystemExit(f"README.md has no {START} ... {END} block")
-    head, rest = text.split(START, 1)
-    tail = rest.split(END, 1)[1]
-    readme.write_text(head + "\n".join(lines) + tail)
-    print("README.md results updated")
+    replace_block(ROOT / "docs" / "results.md", START, END, lines)
+    if q:
+        replace_block(ROOT / "README.md", SUMMARY_START, SUMMARY_END, summary_table(q))
+    print("docs/results.md and README.md results updated")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,8 @@ class TrainConfig:
     """Options of one training run (`seqrl train`)."""
 
     dataset: str = ""
-    """Training data: a seqrl dataset directory, a D4RL .hdf5 file, a Parquet file in the Hub DT schema, a local Minari dataset id, or a Hub dataset id (REPO[:CONFIG])."""
+    """Training data: a seqrl dataset directory, a D4RL .hdf5 file, a Parquet file in the Hub DT schema, a local
+    Minari dataset id, or a Hub dataset id (REPO[:CONFIG])."""
     out: str = "models/run"
     """Output directory: resolved config, model (config.json + model.safetensors), checkpoints, logs."""
     algo: str = "dt"
@@ -71,7 +72,9 @@ class TrainConfig:
     env: Optional[str] = None
     """Gymnasium env id of the data, if the dataset does not record it."""
     window_anchor: str = "start"
-    """Training windows: start (a uniformly drawn step starts the window, which is cut at the episode end and left-padded: the sampling of the DT paper's code, CORL and the HF blog) or end (the drawn step ends the window, which reaches back K steps, left-padded at episode starts)."""
+    """Training windows: start (a uniformly drawn step starts the window, which is cut at the episode end and
+    left-padded: the sampling of the DT paper's code, CORL and the HF blog) or end (the drawn step ends the window,
+    which reaches back K steps, left-padded at episode starts)."""
     top_percent: float = 100.0
     """Train only on the best X%% of episodes by return (filtered BC with --algo bc: 10, 25, 40; 100 = all)."""
     threads: int = 0
@@ -103,7 +106,8 @@ class EvalConfig(RolloutConfig):
     """Options of `seqrl eval`."""
 
     target: list[float] = field(default_factory=list)
-    """Target return (raw reward units); repeat for a small return-conditioning sweep. Default: the best return in the training data."""
+    """Target return (raw reward units); repeat for a small return-conditioning sweep. Default: the best return in
+    the training data."""
     target_normalized: list[float] = field(default_factory=list)
     """Target as a normalized score (0 = random, 100 = expert reference return); repeatable."""
     seed: int = 0
@@ -137,7 +141,8 @@ class CollectConfig:
     max_episode_steps: Optional[int] = None
     """Override the env's time limit."""
     expert_gain: float = 1.0
-    """Scale the scripted expert's proportional gain (> 1 over-drives the joints: a deterministic lower-return controller, like an early checkpoint)."""
+    """Scale the scripted expert's proportional gain (> 1 over-drives the joints: a deterministic lower-return
+    controller, like an early checkpoint)."""
 
 
 @dataclass(frozen=True)

@@ -76,7 +76,8 @@ def model_config(name: str, **values: Any) -> Any:
     """The head's config with its fixed settings applied (values that are not its fields are ignored)."""
     head = get_head(name)
     names = {f.name for f in dataclasses.fields(head.config_cls)}
-    return head.config_cls(**{k: v for k, v in values.items() if k in names and k not in head.settings}, **head.settings)
+    given = {k: v for k, v in values.items() if k in names and k not in head.settings}
+    return head.config_cls(**given, **head.settings)
 
 
 def policy_option_classes() -> list[type]:

@@ -157,5 +157,6 @@ def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = 
         api.create_repo(repo_id, exist_ok=True, private=private)
         api.create_commit(repo_id, operations=ops, commit_message="Upload seqrl model")
     except Exception as e:  # network or auth failures
-        raise SeqrlError(f"push to {repo_id!r} failed: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}") from None
+        reason = str(e).splitlines()[0] if str(e) else ""
+        raise SeqrlError(f"push to {repo_id!r} failed: {type(e).__name__}: {reason}") from None
     return [op.path_in_repo for op in ops]

@@ -1,12 +1,17 @@
-"""Subprocess smoke tests of train.py, eval.py and the seqrl command, and their one-line errors."""
+"""The seqrl command in-process (`seqrl.cli.main`), train.py / eval.py as subprocesses, and one-line errors."""
 
+import contextlib
+import io
 import json
 import os
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+from seqrl.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--embed-dim", "16", "--n-layer", "1", "--context-len", "4", "--batch-size", "8", "--warmup-steps", "2",
@@ -18,15 +23,28 @@ def run(*args, cwd=ROOT):
     return subprocess.run([sys.executable, *args], cwd=cwd, capture_output=True, text=True, env=env, timeout=300)
 
 
-def seqrl(*args):
-    """The `seqrl` console script's entry point, in a subprocess."""
-    return run("-c", "import sys; from seqrl.cli import main; sys.exit(main(sys.argv[1:]))", *args)
+@dataclass
+class Result:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def seqrl(*args) -> Result:
+    """`seqrl ARGS` in this process (the console script's main), output captured; argparse's exits count."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else 1
+    return Result(code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="module")
 def trained(reacher_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("run") / "dt"
-    r = run("train.py", "--dataset", str(reacher_data), "--out", str(out), "--steps", "4", "--checkpoint-every", "2",
+    r = seqrl("train", "--dataset", str(reacher_data), "--out", str(out), "--steps", "4", "--checkpoint-every", "2",
             "--eval-every", "4", "--eval-episodes", "2", *TINY)
     assert r.returncode == 0, r.stderr
     return out
@@ -41,6 +59,7 @@ def test_train_writes_model_config_and_checkpoints(trained):
     assert any("eval/mean_return" in x for x in logged)
 
 
+@pytest.mark.slow
 def test_eval_json_schema(trained, tmp_path):
     out = tmp_path / "res.json"
     r = run("eval.py", str(trained), "--target", "-5", "--target", "-30", "--episodes", "3", "--num-envs", "2",
@@ -58,6 +77,7 @@ def test_eval_json_schema(trained, tmp_path):
     assert json.loads(again.read_text())[0]["returns"] == pytest.approx(res[0]["returns"], abs=1e-4)
 
 
+@pytest.mark.slow
 def test_resume_cli_continues(trained, tmp_path):
     import shutil
 
@@ -86,7 +106,7 @@ def test_resume_cli_continues(trained, tmp_path):
     (["diagnose", "--env", "seqrl/Gamble-v0", "--relabel", "magic", "--out", "/tmp/seqrl-never"], "--relabel takes"),
     (["train", "--algo", "tt", "--dataset", "x.hdf5", "--plan-window", "20"], "cannot exceed --context-len"),
     (["train", "--algo", "tt", "--dataset", "x.hdf5", "--discretization", "log"], "quantile or uniform"),
-    (["train", "--algo", "tt", "--dataset", "x.hdf5", "--attn-dropout", "1.5"], "--attn-dropout and --cdf-act"),
+    (["train", "--algo", "tt", "--dataset", "x.hdf5", "--attn-dropout", "1.5"], "--attn-dropout must lie in [0, 1)"),
     (["train", "--dataset", "x.hdf5", "--window-anchor", "middle"], "--window-anchor must be one of end, start"),
     (["diagnose", "--env", "seqrl/Gamble-v0", "--env-kwargs", '{"arms": [[[0.5, 1]]]}', "--out", "/tmp/seqrl-never"],
      "sum to 1"),
@@ -99,6 +119,7 @@ def test_errors_are_one_line(args, message):
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.slow
 def test_trajectory_transformer_trains_and_plans_from_the_cli(reacher_data, tmp_path):
     out = tmp_path / "tt"
     r = seqrl("train", "--algo", "tt", "--dataset", str(reacher_data), "--out", str(out), "--steps", "3",
@@ -170,6 +191,7 @@ def test_sweep_outputs(trained, tmp_path):
     assert bad.returncode == 1 and "exactly one of" in bad.stderr
 
 
+@pytest.mark.slow
 def test_video_is_recorded_or_skipped_with_a_message(trained, tmp_path):
     r = run("eval.py", str(trained), "--target", "-5", "--episodes", "1", "--video", str(tmp_path / "vid"))
     assert r.returncode == 0, r.stderr
@@ -186,6 +208,7 @@ def test_collect_with_a_trained_model(trained, tmp_path):
     assert info["episodes"] == 2 and info["transitions"] == 100
 
 
+@pytest.mark.slow
 def test_two_process_ddp_training_resumes_exactly(reacher_data, tmp_path):
     """torchrun with 2 CPU processes (gloo): per-process RNG state, and a resumed run matches a straight one."""
 
@@ -216,6 +239,6 @@ def test_two_process_ddp_training_resumes_exactly(reacher_data, tmp_path):
 
 def test_file_system_errors_are_one_line(trained, tmp_path):
     (tmp_path / "adir").mkdir()
-    r = run("eval.py", str(trained), "--target", "-5", "--episodes", "1", "--json", str(tmp_path / "adir"))
+    r = seqrl("eval", trained, "--target", "-5", "--episodes", "1", "--json", tmp_path / "adir")
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert "Is a directory" in r.stderr

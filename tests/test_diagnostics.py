@@ -23,6 +23,7 @@ def arrays(data):
     return acts, rew
 
 
+@pytest.mark.slow
 def test_esper_clusters_ignore_the_chance_outcome(gamble):
     acts, rew = arrays(gamble)
     relabelled, clusters = relabel_esper(gamble, EsperConfig(steps=600))
@@ -52,6 +53,7 @@ def test_luck_analysis_on_the_gamble(gamble):
     assert 0.5 < luck["chance_share_of_rtg_variance"] < 0.9
 
 
+@pytest.mark.slow
 def test_diagnose_report(tmp_path):
     cfg = DiagnoseConfig(env="seqrl/Gamble-v0", collect_episodes=400, steps=150, episodes=40, relabel="expected",
                          out=str(tmp_path / "diag"))

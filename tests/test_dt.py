@@ -68,14 +68,16 @@ def test_discrete_actions_cross_entropy():
     from seqrl.data.episodes import Episodes
 
     rng = np.random.default_rng(0)
-    data = Episodes([make_episode(6, discrete=4, rng=rng) for _ in range(3)], {"action_space": {"type": "Discrete", "n": 4}})
+    data = Episodes([make_episode(6, discrete=4, rng=rng) for _ in range(3)],
+                    {"action_space": {"type": "Discrete", "n": 4}})
     model = tiny_model(data)
     assert model.spec.discrete and model.spec.num_actions == 4
     batch = WindowSampler(FlatEpisodes(data), 4, 8, seed=0).sample()
     assert batch.actions.dtype == torch.int64
     loss = model(batch).loss
     assert loss > 0 and torch.isfinite(loss)
-    act = model.eval().act(batch.observations, batch.actions, batch.returns_to_go, batch.timesteps, batch.attention_mask)
+    act = model.eval().act(batch.observations, batch.actions, batch.returns_to_go, batch.timesteps,
+                           batch.attention_mask)
     assert act.shape == (8,) and act.dtype == torch.int64 and int(act.max()) < 4
 
 
@@ -232,7 +234,8 @@ def test_banded_policy_streams_discrete_actions_as_the_window_does():
     from seqrl.data.episodes import Episodes
 
     rng = np.random.default_rng(1)
-    data = Episodes([make_episode(12, discrete=4, rng=rng) for _ in range(3)], {"action_space": {"type": "Discrete", "n": 4}})
+    data = Episodes([make_episode(12, discrete=4, rng=rng) for _ in range(3)],
+                    {"action_space": {"type": "Discrete", "n": 4}})
     model = banded_model(data)
     with torch.no_grad():  # no random biases or LayerNorm gains drowning the inputs: the greedy action moves
         for name, p in model.named_parameters():

@@ -1,5 +1,8 @@
 """One tester over every registered head: trains through fit(), loss falls, save/load gives the same actions."""
 
+import dataclasses
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -7,19 +10,22 @@ import torch
 from seqrl.config import TrainConfig
 from seqrl.data.spec import DataSpec
 from seqrl.data.targets import average_reward_to_go, hindsight_goal_indices, top_percent_episodes
-from seqrl.data.windows import FlatEpisodes, WindowSampler
-from seqrl.heads import HEADS, algo_of, make_policy, model_config
+from seqrl.data.windows import Batch, DataNeeds, FlatEpisodes, WindowSampler
+from seqrl.heads import HEADS, Head, algo_of, make_policy, model_config
 from seqrl.hub import from_pretrained
+from seqrl.models.actions import UnitActions
+from seqrl.models.base import HeadModel, HeadOutput
 from seqrl.policies.rvs import RvSPolicy
 from seqrl.training.trainer import fit
 
 SMALL = {"dt": dict(embed_dim=16, n_layer=1, context_len=4), "rvs-r": dict(hidden_dim=32),
          "rvs-g": dict(hidden_dim=32, goal_dims=[0, 2]), "bc": dict(hidden_dim=32),
-         "tt": dict(embed_dim=16, n_layer=1, n_head=2, context_len=3, plan_context=2, plan_window=2, num_bins=8, beam_width=4,
+         "tt": dict(embed_dim=16, n_layer=1, n_head=2, context_len=3, plan_context=2, plan_window=2, num_bins=8,
+                    beam_width=4,
                     horizon=2)}
 
 
-@pytest.mark.parametrize("algo", sorted(HEADS))
+@pytest.mark.parametrize("algo", sorted(SMALL))
 def test_every_head_trains_saves_and_loads(algo, synthetic, tmp_path):
     assert set(SMALL) == set(HEADS), "add the new head to SMALL"
     cfg = TrainConfig(dataset="synthetic", out=str(tmp_path / algo), algo=algo, steps=40, batch_size=32,
@@ -103,3 +109,56 @@ def test_filtered_bc_samples_only_top_episodes(synthetic, tmp_path):
     start, end = flat.starts[best], flat.ends[best]
     rows = (b.observations[:, -1][:, None, :] == flat.observations[None]).all(-1).int().argmax(-1)
     assert ((rows >= start) & (rows < end)).all()
+
+
+# ---------------------------------------------------------------- a new head, added the documented way
+# The whole of a head: one model module (config + HeadModel), one policy module, one registry entry.
+# Everything else (trainer, checkpoints, Hub save/load, make_policy) takes it unchanged.
+
+@dataclasses.dataclass(frozen=True)
+class LinearConfig:  # model module: the config ...
+    scale: float = 1.0
+    """Multiplies the unit action."""
+
+    def data_needs(self) -> DataNeeds:
+        return DataNeeds(context_len=1)
+
+
+class LinearModel(HeadModel):  # ... and the model
+    def __init__(self, cfg: LinearConfig, spec: DataSpec):
+        super().__init__(cfg, spec)
+        self.linear = torch.nn.Linear(spec.obs_dim, spec.act_dim)
+        self.units = UnitActions(spec)
+
+    def forward(self, batch: Batch) -> HeadOutput:
+        pred = self.cfg.scale * torch.tanh(self.linear(batch.observations[:, -1]))
+        return HeadOutput(torch.nn.functional.mse_loss(pred, self.units.to_unit(batch.actions[:, -1])), {})
+
+
+class LinearPolicy:  # policy module
+    def __init__(self, model: LinearModel, num_envs: int):
+        self.model = model.eval()
+
+    def reset(self, targets, slots, episodes=None) -> None:
+        pass
+
+    def act(self, obs, last_reward, slots, goal=None):
+        with torch.no_grad():
+            unit = self.model.cfg.scale * torch.tanh(self.model.linear(torch.as_tensor(obs)))
+        return self.model.units.from_unit(unit).numpy()
+
+
+def test_a_new_head_needs_one_model_one_policy_and_one_entry(synthetic, tmp_path, monkeypatch):
+    monkeypatch.setitem(HEADS, "linear", Head(LinearConfig, LinearModel, LinearPolicy, ("linear",)))  # registry
+    out = fit(TrainConfig(dataset="synthetic", out=str(tmp_path / "lin"), algo="linear", steps=30, batch_size=32,
+                          warmup_steps=0, lr=1e-2, log_every=10, checkpoint_every=15),
+              model_config("linear"), synthetic)
+    losses = [json.loads(x)["loss"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert losses[-1] < losses[0]
+    model = from_pretrained(str(out))
+    assert algo_of(model) == "linear" and sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step-15",
+                                                                                                        "step-30"]
+    policy = make_policy(model, 2)
+    obs = np.random.default_rng(0).normal(size=(2, 3)).astype(np.float32)
+    np.testing.assert_array_equal(policy.act(obs, np.zeros(2), np.arange(2)), LinearPolicy(model, 2).act(
+        obs, np.zeros(2), np.arange(2)))

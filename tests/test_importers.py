@@ -78,7 +78,8 @@ def test_minari_local_dataset(tmp_path, monkeypatch):
         for t in range(n):
             act = env.action_space.sample()
             obs, rew, _, _, _ = env.step(act)
-            o.append(obs), a.append(act), r.append(rew), te.append(i == 0 and t == n - 1), tr.append(i == 1 and t == n - 1)
+            o.append(obs), a.append(act), r.append(rew)
+            te.append(i == 0 and t == n - 1), tr.append(i == 1 and t == n - 1)
         buffers.append(EpisodeBuffer(observations=np.array(o), actions=np.array(a), rewards=r, terminations=te,
                                      truncations=tr))
     minari.create_dataset_from_buffers("seqrltest/pendulum/tiny-v0", buffers, env="Pendulum-v1",
@@ -117,7 +118,8 @@ def test_discrete_round_trip(tmp_path):
      "episode 1: field 'rewards' has a NaN or inf value at step 1"),
     (lambda e: e[2].__setitem__("actions", e[2]["actions"][:-1]), "episode 2: field 'actions' has 2 steps"),
     (lambda e: e.__setitem__(3, {k: v[:0] for k, v in e[3].items()}), "episode 3: empty episode"),
-    (lambda e: e[0].__setitem__("observations", np.zeros((5, 4), np.float32)), "episode 0: field .observations.*observation space"),
+    (lambda e: e[0].__setitem__("observations", np.zeros((5, 4), np.float32)),
+     "episode 0: field .observations.*observation space"),
     (lambda e: e[4].pop("truncations"), "episode 4: field 'truncations' is missing"),
     (lambda e: e[1]["observations"].__setitem__((2, 0), np.inf), "episode 1: field 'observations' has a NaN"),
 ])

@@ -12,7 +12,8 @@ from seqrl.hub import from_pretrained, save_pretrained
 from seqrl.models.tt import KVBuffer, TrajectoryTransformer, TTConfig
 from seqrl.policies.tt import TokenWindow, TTPolicy, beam_plan, draw, filter_bins, planner_settings
 
-SMALL = TTConfig(embed_dim=16, n_layer=2, n_head=2, context_len=4, plan_context=2, plan_window=2, num_bins=10, beam_width=6,
+SMALL = TTConfig(embed_dim=16, n_layer=2, n_head=2, context_len=4, plan_context=2, plan_window=2, num_bins=10,
+                 beam_width=6,
                  horizon=3, n_expand=2, termination_penalty=-10.0)
 
 

@@ -18,7 +18,8 @@ from seqrl.errors import SeqrlError
 
 # D4RL task prefix -> the gymnasium env with the same observation and action spaces (D4RL's ant has 111
 # observation dims, which no plain Ant-v5 has: pass --env for it)
-D4RL_TASKS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5", "walker": "Walker2d-v5"}
+D4RL_TASKS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5",
+              "walker": "Walker2d-v5"}
 
 
 def guess_env_id(name: str) -> Optional[str]:
@@ -148,14 +149,16 @@ def load_parquet(path: str | Path, env_id: Optional[str] = None) -> Episodes:
 
 
 def load_hub_dataset(spec: str, env_id: Optional[str] = None) -> Episodes:
-    """A Hub dataset id in the DT schema, `REPO[:CONFIG]`, e.g. edbeeching/decision_transformer_gym_replay:hopper-medium-v2."""
+    """A Hub dataset id in the DT schema, `REPO[:CONFIG]`, e.g.
+    edbeeching/decision_transformer_gym_replay:hopper-medium-v2."""
     import datasets
 
     repo, _, name = spec.partition(":")
     try:
         ds = datasets.load_dataset(repo, name or None, split="train")
     except Exception as e:  # offline, unknown repo, unknown config: all end here
-        raise SeqrlError(f"cannot load Hub dataset {spec!r}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise SeqrlError(f"cannot load Hub dataset {spec!r}: {reason}") from None
     return load_hub_dt_table(ds.data.table if hasattr(ds, "data") else ds, spec, env_id or guess_env_id(name or repo))
 
 

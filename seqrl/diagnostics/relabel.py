@@ -86,12 +86,14 @@ def _standardize(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def _mlp(inp: int, out: int, hidden: int) -> nn.Module:
-    return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, out))
+    return nn.Sequential(nn.Linear(inp, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                         nn.Linear(hidden, out))
 
 
 def _with_rtg(data: Episodes, rtg: np.ndarray, how: str) -> Episodes:
     """A copy of `data` whose episodes carry relabelled returns-to-go (rtg [E, T] padded)."""
-    eps = [{**ep, "returns_to_go": rtg[i, : len(ep["rewards"])].astype(np.float32)} for i, ep in enumerate(data.episodes)]
+    eps = [{**ep, "returns_to_go": rtg[i, : len(ep["rewards"])].astype(np.float32)}
+           for i, ep in enumerate(data.episodes)]
     return Episodes(eps, {**data.metadata, "relabel": how})
 
 

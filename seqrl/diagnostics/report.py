@@ -83,7 +83,8 @@ def _train_dt(data: Episodes, out: Path, steps: int, seed: int, source: str) -> 
     scale = float(max(1.0, np.abs(data.returns).max()))
     model_cfg = dataclasses.replace(DIAGNOSE_DT, context_len=min(DIAGNOSE_DT.context_len, longest),
                                     return_scale=scale)
-    cfg = TrainConfig(dataset=source, out=str(out), steps=steps, seed=seed, warmup_steps=min(DIAGNOSE_WARMUP, steps // 5),
+    cfg = TrainConfig(dataset=source, out=str(out), steps=steps, seed=seed,
+                      warmup_steps=min(DIAGNOSE_WARMUP, steps // 5),
                       checkpoint_every=steps, log_every=max(1, steps // 4), **DIAGNOSE_TRAIN)
     if (out / "checkpoints").exists():
         shutil.rmtree(out)
@@ -184,7 +185,8 @@ def markdown(r: dict[str, Any]) -> str:
             + " | calibration error | best achieved |",
             "|---|" + "---|" * (len(r["methods"]["naive"]["targets"]) + 2)]
     for name, x in r["methods"].items():
-        rows.append(f"| {name} | " + " | ".join(f"{m:.2f} ± {s:.2f}" for m, s in zip(x["achieved_mean"], x["achieved_std"]))
+        cells = " | ".join(f"{m:.2f} ± {s:.2f}" for m, s in zip(x["achieved_mean"], x["achieved_std"]))
+        rows.append(f"| {name} | " + cells
                     + f" | {x['calibration_error']:.2f} | {x['best_achieved']:.2f} |")
     oracle = "n/a (no transition table)" if r["oracle_return"] is None else f"{r['oracle_return']:.3f}"
     return "\n".join([f"# Return-conditioning diagnosis: {r['env_id']}", "", r["verdict"], "",

@@ -35,7 +35,8 @@ def collect(env_id: str, policy_spec: str, episodes: int, out: Optional[str] = N
     """Roll out a behaviour policy and save the episodes as a seqrl dataset."""
     if episodes <= 0:
         raise SeqrlError(f"--episodes must be > 0; got {episodes}")
-    out_path = Path(out) if out else Path("data") / f"{env_id.replace('/', '_')}-{policy_spec.replace(':', '-').replace('/', '_')}"
+    default = f"{env_id.replace('/', '_')}-{policy_spec.replace(':', '-').replace('/', '_')}"
+    out_path = Path(out) if out else Path("data") / default
     if out_path.exists():
         raise SeqrlError(f"{out_path} already exists; choose another --out or remove it")
     env = make_env(env_id, env_kwargs, max_episode_steps)

@@ -36,8 +36,7 @@ def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, act
         cfg = GPT2Config(vocab_size=1, n_positions=n_positions, n_embd=embed_dim, n_layer=n_layer, n_head=n_head,
                          n_inner=4 * embed_dim, activation_function=activation, resid_pdrop=dropout,
                          embd_pdrop=dropout, attn_pdrop=dropout if attn_dropout is None else attn_dropout,
-                         bos_token_id=None, eos_token_id=None, use_cache=False)
-        cfg._attn_implementation = "sdpa"
+                         bos_token_id=None, eos_token_id=None, use_cache=False, attn_implementation="sdpa")
         gpt = GPT2Model(cfg)
         gpt.wte.weight.requires_grad_(False)  # tokens arrive embedded; an unused trainable table breaks DDP
         return gpt
@@ -48,9 +47,9 @@ def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, act
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """Inverted dropout at rate round(p * 2**16) / 2**16 (within 8e-6 of p), from 16 random bits per element.
 
-    torch's CPU dropout draws one Bernoulli variate per element (~5.6 ns each here); slicing 64-bit words
-    into four 16-bit lanes draws a quarter as many, and a DT training step ~8% faster. Uses (and advances)
-    the global torch generator, so seeded runs and resumed runs repeat exactly.
+    Draws 64-bit random words and slices each into four 16-bit lanes, instead of one Bernoulli variate per
+    element as torch's CPU dropout does. Uses (and advances) the global torch generator, so seeded runs and
+    resumed runs repeat exactly.
     """
     if not training or p == 0:
         return x

@@ -45,7 +45,10 @@ class DTConfig:
     activation: str = "relu"
     """MLP activation inside the GPT-2 blocks."""
     attention_band: int = 0
-    """0: every token sees the whole window (the DT paper). N > 0: every token sees only the 3N-1 latest tokens, itself included (at the first layer s_t sees exactly its last N steps); needs --context-len >= n_layer * N, so training windows hold a token's whole reach. Evaluation then streams each episode through a key/value cache, computing each token once, and gives exactly what the model computes at the end of a full training window."""
+    """0: every token sees the whole window (the DT paper). N > 0: every token sees only the 3N-1 latest tokens,
+    itself included (at the first layer s_t sees exactly its last N steps); needs --context-len >= n_layer * N, so
+    training windows hold a token's whole reach. Evaluation then streams each episode through a key/value cache,
+    computing each token once, and gives exactly what the model computes at the end of a full training window."""
 
     def __post_init__(self) -> None:
         from transformers.activations import ACT2FN

@@ -40,7 +40,8 @@ class PlannerConfig:
     plan_context: int = 5
     """Planner: previous real transitions kept as context (0: the current observation only)."""
     plan_window: int = 5
-    """Planner: the model sees at most plan_window * D - 1 tokens, cropped by whole transitions (the paper's rule; a plan that fits, plan_context + horizon <= plan_window, never moves the window and caches best)."""
+    """Planner: the model sees at most plan_window * D - 1 tokens, cropped by whole transitions (the paper's rule; a
+    plan that fits, plan_context + horizon <= plan_window, never moves the window and caches best)."""
     k_obs: int = 1
     """Planner: observation tokens drawn from the top-k bins (1: greedy)."""
     k_act: int = 0
@@ -159,7 +160,8 @@ class TrajectoryTransformer(HeadModel):
 
     def tokenize(self, batch: Batch) -> torch.Tensor:
         """Batch windows -> [B, K * D] bin indices (transition-major: obs, action, reward, value)."""
-        joined = torch.cat([batch.observations, batch.actions, self._rewards(batch.rewards, batch.terminations)[..., None],
+        rewards = self._rewards(batch.rewards, batch.terminations)
+        joined = torch.cat([batch.observations, batch.actions, rewards[..., None],
                             batch.values[..., None]], dim=-1)  # [B, K, D]
         return self.discretizer.encode(joined).reshape(joined.shape[0], -1)
 

@@ -48,7 +48,8 @@ class ScriptedPolicy(EpisodeSeeded):
 
 def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int,
                           expert_gain: float = 1.0) -> Any:
-    """Parse --policy random|expert|expert:NOISE_STD into a behaviour policy (model:DIR is seqrl.evaluation.collect's)."""
+    """Parse --policy random|expert|expert:NOISE_STD into a behaviour policy (model:DIR is
+    seqrl.evaluation.collect's)."""
     kind, _, arg = spec.partition(":")
     if kind == "random" and not arg:
         return RandomPolicy(env.action_space, seed)

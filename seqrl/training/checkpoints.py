@@ -87,7 +87,8 @@ def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, sc
     """
     state = json.loads((path / "state.json").read_text())
     defaults = {f.name: f.default for f in dataclasses.fields(model_cfg) if f.default is not dataclasses.MISSING}
-    saved = {**state["training"], **(json.loads(json.dumps({**defaults, **state["model"]})) if "model" in state else {})}
+    saved_model = json.loads(json.dumps({**defaults, **state["model"]})) if "model" in state else {}
+    saved = {**state["training"], **saved_model}
     model_dict = dataclasses.asdict(model_cfg)
     current = {**training_dict, **(json.loads(json.dumps(model_dict)) if "model" in state else {})}
     may_differ = RESUME_MAY_DIFFER - ({"steps"} if training_dict["schedule"] == "cosine" else set())

@@ -1,0 +1,76 @@
+"""seqrl's Decision Transformer as transformers' `DecisionTransformerModel`: the same architecture.
+
+The GPT-2 blocks map one to one (gpt.* -> encoder.*), as do the five embeddings and the action head
+(predict_action -> predict_action.0). transformers' state and return heads are never used for actions;
+its position table is longer, and both models read only its row 0. transformers' model takes normalized
+states, returns-to-go already divided by the return scale and actions in [-1, 1] units; its
+`action_preds` are seqrl's unit actions (`DecisionTransformer.action_output`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+from seqrl.errors import SeqrlError
+from seqrl.models.dt import DecisionTransformer
+
+EMBEDDINGS = ("embed_timestep", "embed_return", "embed_state", "embed_action", "embed_ln")
+HF_POSITIONS = 1024  # transformers' default n_positions; only row 0 is ever read
+
+
+def check_exportable(model: DecisionTransformer) -> None:
+    """One-line errors for the DTs transformers cannot express."""
+    if model.spec.discrete:
+        raise SeqrlError("transformers' DecisionTransformerModel has continuous actions only; this DT is discrete")
+    if model.band is not None:
+        raise SeqrlError("transformers' DecisionTransformerModel attends to the whole window; this DT was trained "
+                         "with --attention-band")
+
+
+def transformers_config(model: DecisionTransformer) -> Any:
+    """The DecisionTransformerConfig of the same architecture."""
+    from transformers import DecisionTransformerConfig
+
+    check_exportable(model)
+    cfg, spec, gpt = model.cfg, model.spec, model.gpt.config
+    return DecisionTransformerConfig(
+        state_dim=spec.obs_dim, act_dim=spec.act_dim, hidden_size=cfg.embed_dim, max_ep_len=spec.max_ep_len,
+        action_tanh=True, n_layer=cfg.n_layer, n_head=cfg.n_head, n_inner=gpt.n_inner,
+        activation_function=cfg.activation, n_positions=max(HF_POSITIONS, gpt.n_positions),
+        resid_pdrop=cfg.dropout, embd_pdrop=cfg.dropout, attn_pdrop=cfg.dropout,
+        layer_norm_epsilon=gpt.layer_norm_epsilon)
+
+
+def transformers_state_dict(model: DecisionTransformer, reference: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """seqrl's weights under transformers' names; `reference` (a fresh model's state dict) supplies the unused
+    state/return heads and the position rows seqrl does not keep."""
+    out = dict(reference)
+    for key, value in model.state_dict().items():
+        head, _, rest = key.partition(".")
+        if head == "gpt":
+            name = f"encoder.{rest}"
+        elif head == "predict_action":
+            name = f"predict_action.0.{rest}"
+        elif head in EMBEDDINGS:
+            name = key
+        else:
+            continue
+        if name not in out:
+            raise SeqrlError(f"no transformers weight for seqrl's {key}")
+        if name == "encoder.wpe.weight":
+            value = torch.cat([value, out[name][len(value):]])
+        if out[name].shape != value.shape:
+            raise SeqrlError(f"{key}: seqrl {tuple(value.shape)} vs transformers {tuple(out[name].shape)}")
+        out[name] = value.detach().clone()
+    return out
+
+
+def to_transformers(model: DecisionTransformer) -> Any:
+    """A transformers DecisionTransformerModel holding this DT's weights (eval mode)."""
+    from transformers import DecisionTransformerModel
+
+    hf = DecisionTransformerModel(transformers_config(model))
+    hf.load_state_dict(transformers_state_dict(model, hf.state_dict()))
+    return hf.eval()
