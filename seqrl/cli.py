@@ -16,6 +16,7 @@ import numpy as np
 
 from seqrl.config import (
     CollectConfig,
+    DiagnoseConfig,
     EvalConfig,
     OneLineParser,
     RolloutConfig,
@@ -155,8 +156,6 @@ def cmd_sweep(argv: Sequence[str], prog: str) -> int:
 
 
 def cmd_diagnose(argv: Sequence[str], prog: str) -> int:
-    from seqrl.diagnostics.report import DiagnoseConfig, diagnose
-
     parser = OneLineParser(prog=prog, description="Diagnose return conditioning on an env and dataset; compare fixes.")
     add_dataclass_args(parser, DiagnoseConfig)
     cfg = config_from_args(DiagnoseConfig, parser.parse_args(argv))
@@ -164,6 +163,8 @@ def cmd_diagnose(argv: Sequence[str], prog: str) -> int:
         import torch
 
         torch.set_num_threads(cfg.threads)
+    from seqrl.diagnostics.report import diagnose
+
     report = diagnose(cfg)
     print(report["verdict"])
     print(f"wrote {Path(cfg.out) / 'report.json'}, report.md, calibration.png")

@@ -12,6 +12,7 @@ import ast
 import dataclasses
 import inspect
 import json
+import math
 import textwrap
 import typing
 from dataclasses import dataclass, field
@@ -159,6 +160,38 @@ class SweepConfig(RolloutConfig):
     """Output directory for sweep.csv, sweep.json and sweep.png (default: MODEL/sweep)."""
 
 
+@dataclass(frozen=True)
+class DiagnoseConfig:
+    """Options of `seqrl diagnose`."""
+
+    env: str = ""
+    """Gymnasium env id to diagnose (e.g. seqrl/Gamble-v0, seqrl/Gridworld-v0)."""
+    env_kwargs: str = "{}"
+    """JSON object of keyword arguments for gymnasium.make."""
+    dataset: Optional[str] = None
+    """Data to diagnose (default: collect random-policy episodes)."""
+    model: Optional[str] = None
+    """A trained return-conditioned model to diagnose (default: train a DT on the data)."""
+    relabel: str = "esper,expected"
+    """Comma-separated fixes to train and compare with the naive model: esper, expected (or none)."""
+    collect_episodes: int = 2000
+    """Random-policy episodes to collect when no --dataset is given."""
+    steps: int = 600
+    """Training steps of each DT."""
+    targets: list[float] = field(default_factory=list, metadata={"nargs": "+"})
+    """Commanded targets (default: 7 evenly spaced over the data's return range)."""
+    episodes: int = 200
+    """Evaluation episodes per target."""
+    horizon: Optional[int] = None
+    """Horizon of the oracle where the env has no time limit."""
+    seed: int = 0
+    """Seed of collection, training and evaluation."""
+    out: str = "models/diagnose"
+    """Output directory: report.json, report.md, calibration.png, and the trained models."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default)."""
+
+
 # ---------------------------------------------------------------- dataclass -> argparse
 
 
@@ -193,6 +226,17 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def finite_float(text: str) -> float:
+    """argparse type for float options: NaN and infinity are refused (no seqrl option takes them)."""
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(text)
+    return value
+
+
+finite_float.__name__ = "finite float"  # argparse names the type in its error: "invalid finite float value"
+
+
 def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: tuple[str, ...] = (),
                        exclude: tuple[str, ...] = (), defaults: Optional[dict[str, Any]] = None,
                        overrides: bool = False) -> None:
@@ -218,13 +262,13 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: t
         if tp is bool:
             kwargs["action"] = argparse.BooleanOptionalAction
         elif origin is list and f.metadata.get("nargs"):
-            kwargs.update(type=args[0], nargs=f.metadata["nargs"])
+            kwargs.update(type=arg_type(args[0]), nargs=f.metadata["nargs"])
         elif origin is list:
-            kwargs.update(type=args[0], action="append")
+            kwargs.update(type=arg_type(args[0]), action="append")
         elif origin is tuple:
-            kwargs.update(type=args[0], nargs=len(args), metavar=tuple(f.name.upper() for _ in args))
+            kwargs.update(type=arg_type(args[0]), nargs=len(args), metavar=tuple(f.name.upper() for _ in args))
         else:
-            kwargs["type"] = tp
+            kwargs["type"] = arg_type(tp)
         name = f.name.replace("_", "-")
         if f.name in positional:
             kwargs.pop("dest")
@@ -232,6 +276,10 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls: type, positional: t
         else:
             parser.add_argument(f"--{name}", default=None, **kwargs)
         parser.set_defaults(**{f"_default_{f.name}": default})
+
+
+def arg_type(tp: type) -> Any:
+    return finite_float if tp is float else tp
 
 
 def config_from_args(cls: type, ns: argparse.Namespace, exclude: tuple[str, ...] = ()) -> Any:
@@ -278,6 +326,25 @@ def check_choice(value: str, choices: tuple[str, ...], option: str) -> None:
 
 
 def check_positive(value: float, option: str, allow_zero: bool = False) -> None:
-    """One-line error for a count or rate that must be > 0 (or >= 0)."""
+    """One-line error for a count or rate that must be > 0 (or >= 0); NaN and infinity are refused too."""
+    if not math.isfinite(value):
+        raise SeqrlError(f"{option} must be a finite number; got {value}")
     if value < 0 or (value == 0 and not allow_zero):
         raise SeqrlError(f"{option} must be {'>= 0' if allow_zero else '> 0'}; got {value}")
+
+
+def check_finite_fields(cfg: Any) -> None:
+    """One-line error naming the first float field (or float in a list/tuple field) that is NaN or infinite."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        values = value if isinstance(value, (list, tuple)) else [value]
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise SeqrlError(f"--{f.name.replace('_', '-')} must be finite; got {value}")
+
+
+def check_backbone(embed_dim: int, n_head: int, dropout: float) -> None:
+    """One-line errors for the GPT-2 settings every transformer head shares."""
+    if embed_dim < 1 or n_head < 1 or embed_dim % n_head:
+        raise SeqrlError(f"--embed-dim ({embed_dim}) must be a positive multiple of --n-head ({n_head})")
+    if not 0 <= dropout < 1:
+        raise SeqrlError(f"--dropout must be in [0, 1); got {dropout}")

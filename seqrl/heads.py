@@ -1,24 +1,34 @@
 """The one registry: head name -> config class, model class, policy, fixed settings, training defaults.
 
-Adding a head = one model module (config with `data_needs()` + a `HeadModel`), one policy module and one
-entry here; it then runs through the same trainer, evaluator, checkpoints, Hub card and CLI.
+Adding a head = one model module (a config dataclass with `data_needs()` and a `HeadModel`), one policy
+module and one entry here; it then runs through the same trainer, evaluator, checkpoints, Hub card and
+CLI. The built-in heads keep their configs in torch-free `*_config` modules and name their model and
+policy as "module:attribute", imported on first use, so `seqrl train --help` starts without torch.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Optional
 
 from seqrl.errors import SeqrlError
-from seqrl.models.base import HeadModel
-from seqrl.models.dt import DecisionTransformer, DTConfig
-from seqrl.models.rvs import RvSConfig, RvSModel
-from seqrl.models.tt import PlannerConfig, TrajectoryTransformer, TTConfig
-from seqrl.policies.base import Policy
-from seqrl.policies.dt import dt_policy
-from seqrl.policies.rvs import GoalOptions, RewardOptions, RvSPolicy
-from seqrl.policies.tt import TTPolicy
+from seqrl.models.dt_config import DTConfig
+from seqrl.models.rvs_config import GoalOptions, RewardOptions, RvSConfig
+from seqrl.models.tt_config import PlannerConfig, TTConfig
+
+if TYPE_CHECKING:
+    from seqrl.models.base import HeadModel
+    from seqrl.policies.base import Policy
+
+
+def resolve(target: Any) -> Any:
+    """An object, or the attribute a "package.module:attribute" string names (imported here)."""
+    if not isinstance(target, str):
+        return target
+    module, _, attribute = target.partition(":")
+    return getattr(importlib.import_module(module), attribute)
 
 
 @dataclass(frozen=True)
@@ -27,10 +37,10 @@ class Head:
 
     config_cls: type
     """Frozen dataclass of hyperparameters with `data_needs()`; its fields become `seqrl train` options."""
-    model_cls: type
-    """`HeadModel` subclass built as model_cls(config, DataSpec)."""
-    policy: Callable[..., Policy]
-    """policy(model, num_envs, **options) -> the rollout Policy of a trained model."""
+    model: type | str
+    """`HeadModel` subclass built as model(config, DataSpec), or its "module:Class"."""
+    policy: Callable[..., "Policy"] | str
+    """policy(model, num_envs, **options) -> the rollout Policy of a trained model, or its "module:name"."""
     tags: tuple[str, ...]
     """Hub card tags."""
     settings: dict[str, Any] = field(default_factory=dict)
@@ -40,21 +50,32 @@ class Head:
     policy_options: Optional[type] = None
     """Dataclass of the `seqrl eval` options its policy takes (None: none)."""
 
+    @property
+    def model_cls(self) -> type:
+        return resolve(self.model)
+
+    @property
+    def policy_fn(self) -> Callable[..., "Policy"]:
+        return resolve(self.policy)
+
 
 RVS_TRAIN = {"lr": 1e-3, "batch_size": 1024, "warmup_steps": 0, "weight_decay": 0.0, "grad_clip": 0.0}
 TT_TRAIN = {"lr": 6e-4, "betas": (0.9, 0.95), "weight_decay": 0.1, "grad_clip": 1.0, "batch_size": 256,
             "warmup_steps": 500, "schedule": "cosine",  # the TT paper's optimizer (warmup: ~1 epoch there)
             "window_anchor": "end"}
 
+DT, DT_POLICY = "seqrl.models.dt:DecisionTransformer", "seqrl.policies.dt:dt_policy"
+TT, TT_POLICY = "seqrl.models.tt:TrajectoryTransformer", "seqrl.policies.tt:TTPolicy"
+RVS, RVS_POLICY = "seqrl.models.rvs:RvSModel", "seqrl.policies.rvs:RvSPolicy"
+
 HEADS: dict[str, Head] = {
-    "dt": Head(DTConfig, DecisionTransformer, dt_policy, ("decision-transformer",)),
-    "tt": Head(TTConfig, TrajectoryTransformer, TTPolicy, ("trajectory-transformer",), {}, TT_TRAIN,
-               PlannerConfig),
-    "rvs-r": Head(RvSConfig, RvSModel, RvSPolicy, ("rvs", "reward-conditioned"), {"conditioning": "reward"},
-                  RVS_TRAIN, RewardOptions),
-    "rvs-g": Head(RvSConfig, RvSModel, RvSPolicy, ("rvs", "goal-conditioned"), {"conditioning": "goal"}, RVS_TRAIN,
+    "dt": Head(DTConfig, DT, DT_POLICY, ("decision-transformer",)),
+    "tt": Head(TTConfig, TT, TT_POLICY, ("trajectory-transformer",), {}, TT_TRAIN, PlannerConfig),
+    "rvs-r": Head(RvSConfig, RVS, RVS_POLICY, ("rvs", "reward-conditioned"), {"conditioning": "reward"}, RVS_TRAIN,
+                  RewardOptions),
+    "rvs-g": Head(RvSConfig, RVS, RVS_POLICY, ("rvs", "goal-conditioned"), {"conditioning": "goal"}, RVS_TRAIN,
                   GoalOptions),
-    "bc": Head(RvSConfig, RvSModel, RvSPolicy, ("behavior-cloning",), {"conditioning": "none"}, RVS_TRAIN),
+    "bc": Head(RvSConfig, RVS, RVS_POLICY, ("behavior-cloning",), {"conditioning": "none"}, RVS_TRAIN),
 }
 
 
@@ -64,7 +85,7 @@ def get_head(name: str) -> Head:
     return HEADS[name]
 
 
-def algo_of(model: HeadModel) -> str:
+def algo_of(model: "HeadModel") -> str:
     """The registry name of a model instance."""
     for name, head in HEADS.items():
         if isinstance(model, head.model_cls) and all(getattr(model.cfg, k) == v for k, v in head.settings.items()):
@@ -85,7 +106,7 @@ def policy_option_classes() -> list[type]:
     return list(dict.fromkeys(h.policy_options for h in HEADS.values() if h.policy_options is not None))
 
 
-def make_policy(model: HeadModel, num_envs: int, **options: Any) -> Policy:
+def make_policy(model: "HeadModel", num_envs: int, **options: Any) -> "Policy":
     """The rollout policy for a loaded model; options given (not None/False) must be ones its head takes."""
     algo = algo_of(model)
     head = get_head(algo)
@@ -94,4 +115,4 @@ def make_policy(model: HeadModel, num_envs: int, **options: Any) -> Policy:
     wrong = [k for k in given if k not in allowed]
     if wrong:
         raise SeqrlError(f"{', '.join('--' + k.replace('_', '-') for k in wrong)} does not apply to a {algo} model")
-    return head.policy(model, num_envs, **given)
+    return head.policy_fn(model, num_envs, **given)

@@ -16,16 +16,18 @@ from pathlib import Path
 from typing import Any, Optional
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from seqrl import __version__
 from seqrl.data.spec import DataSpec
 from seqrl.errors import SeqrlError
+from seqrl.files import load_tensors, read_json_object
 from seqrl.heads import algo_of, get_head
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
 EVAL_RESULTS_NAME = "eval_results.json"
+SAVE_PREFIX = ".save-"  # save_pretrained's temporary directory inside the model directory
 
 
 def model_config_dict(model: torch.nn.Module, training: Optional[dict[str, Any]] = None) -> dict[str, Any]:
@@ -44,7 +46,7 @@ def save_pretrained(model: torch.nn.Module, path: str | os.PathLike, training: O
     """Save a model directory; the two files are replaced atomically (write elsewhere, then rename)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".save-", dir=path))
+    tmp = Path(tempfile.mkdtemp(prefix=SAVE_PREFIX, dir=path))
     try:
         write_model_files(model, tmp, training)
         for name in (WEIGHTS_NAME, CONFIG_NAME):
@@ -77,16 +79,16 @@ def resolve_model_dir(path_or_repo_id: str) -> Path:
 def from_pretrained(path_or_repo_id: str) -> torch.nn.Module:
     """Load a model saved by `save_pretrained` from a directory or a Hub repo id (eval mode)."""
     directory = resolve_model_dir(path_or_repo_id)
+    cfg = read_json_object(directory / CONFIG_NAME)
     try:
-        cfg = json.loads((directory / CONFIG_NAME).read_text())
         head = get_head(cfg["algo"])
         names = {f.name for f in dataclasses.fields(head.config_cls)}
         model_cfg = head.config_cls(**{k: v for k, v in cfg["model"].items() if k in names})
         spec = DataSpec.from_dict(cfg["data"])
-    except (KeyError, TypeError, json.JSONDecodeError) as e:
-        raise SeqrlError(f"{directory / CONFIG_NAME} is not a valid seqrl model config: {e}") from None
+    except (KeyError, TypeError, AttributeError) as e:
+        raise SeqrlError(f"{directory / CONFIG_NAME} is not a valid seqrl model config: {e!r}") from None
     model = head.model_cls(model_cfg, spec)
-    state = load_file(str(directory / WEIGHTS_NAME))
+    state = load_tensors(directory / WEIGHTS_NAME)
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise SeqrlError(f"{directory / WEIGHTS_NAME} does not match its config: missing {missing[:3]}, "

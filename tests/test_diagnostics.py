@@ -5,9 +5,10 @@ import json
 import numpy as np
 import pytest
 
+from seqrl.config import DiagnoseConfig
 from seqrl.data.episodes import Episodes
 from seqrl.diagnostics.relabel import EsperConfig, expected_returns, luck_analysis, outcome_independence, relabel_esper
-from seqrl.diagnostics.report import DiagnoseConfig, diagnose
+from seqrl.diagnostics.report import diagnose
 from seqrl.evaluation.collect import collect
 
 

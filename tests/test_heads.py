@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from seqrl.config import TrainConfig
-from seqrl.data.spec import DataSpec
+from seqrl.data.spec import DataNeeds, DataSpec
 from seqrl.data.targets import average_reward_to_go, hindsight_goal_indices, top_percent_episodes
-from seqrl.data.windows import Batch, DataNeeds, FlatEpisodes, WindowSampler
+from seqrl.data.windows import Batch, FlatEpisodes, WindowSampler
 from seqrl.heads import HEADS, Head, algo_of, make_policy, model_config
 from seqrl.hub import from_pretrained
 from seqrl.models.actions import UnitActions

@@ -10,7 +10,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "seqrl"
 LAYERS = [  # module prefixes, bottom first; a module may import its own layer or any below
-    ("seqrl", "seqrl.errors", "seqrl.config", "seqrl.envs"),
+    ("seqrl", "seqrl.errors", "seqrl.files", "seqrl.config", "seqrl.envs"),
     ("seqrl.data",),
     ("seqrl.models",),
     ("seqrl.policies",),

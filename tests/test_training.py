@@ -10,7 +10,7 @@ from seqrl.config import TrainConfig
 from seqrl.data.windows import WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.hub import from_pretrained
-from seqrl.training.checkpoints import checkpoints
+from seqrl.training.checkpoints import checkpoints, read_optimizer
 from seqrl.training.optim import lr_factor
 from seqrl.training.trainer import fit
 from tests.conftest import TINY_DT
@@ -59,8 +59,10 @@ def test_checkpoint_contents_are_pickle_free_and_in_place(synthetic, tmp_path):
     fit(cfg(out, keep_checkpoints=1), TINY_DT, synthetic)
     assert [p.name for p in checkpoints(out)] == ["step-6"]
     files = sorted(p.name for p in (out / "checkpoints" / "step-6").iterdir())
-    assert files == ["config.json", "model.safetensors", "optimizer.pt", "rng-0.safetensors", "state.json"]
-    torch.load(out / "checkpoints" / "step-6" / "optimizer.pt", weights_only=True)  # loads without unpickling code
+    assert files == ["config.json", "model.safetensors", "optimizer.json", "optimizer.safetensors",
+                     "rng-0.safetensors", "state.json"]
+    opt = read_optimizer(out / "checkpoints" / "step-6")  # safetensors + JSON: nothing to unpickle
+    assert {"exp_avg", "exp_avg_sq", "step"} <= set(opt["state"][0]) and opt["param_groups"][0]["betas"] == (0.9, 0.999)
     config = json.loads((out / "config.json").read_text())
     assert config["algo"] == "dt" and config["training"]["steps"] == 6 and config["training"]["trained_steps"] == 6
     assert config["data"]["obs_dim"] == 3 and len(config["data"]["state_mean"]) == 3

@@ -25,6 +25,7 @@ from typing import Any, Optional
 import numpy as np
 
 from seqrl.errors import SeqrlError
+from seqrl.files import read_json_object
 
 FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
 GOAL_FIELDS = ("achieved_goal", "desired_goal")  # optional, both or neither
@@ -119,7 +120,7 @@ class Episodes:
             if ep["actions"].dtype.kind == "f":
                 ep["actions"] = ep["actions"].astype(np.float32)
             episodes.append(ep)
-        return cls(episodes, json.loads((path / METADATA_FILE).read_text()))
+        return cls(episodes, read_json_object(path / METADATA_FILE))
 
     def summary(self) -> dict[str, Any]:
         """Counts and return statistics (normalized where reference returns are known)."""

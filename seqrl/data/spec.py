@@ -113,3 +113,17 @@ class DataSpec:
 
     def mean_std(self) -> tuple[np.ndarray, np.ndarray]:
         return np.asarray(self.state_mean, np.float32), np.asarray(self.state_std, np.float32)
+
+
+@dataclass(frozen=True)
+class DataNeeds:
+    """What the data pipeline computes for a head (each head config's `data_needs()`)."""
+
+    context_len: int
+    """K: steps per training window."""
+    discount: Optional[float] = None
+    """Discount of the per-step value (TT's value token); None: no values are computed."""
+    termination_penalty: float = 0.0
+    """Added to a terminating step's reward before values are computed."""
+    hindsight_goals: bool = False
+    """Draw one hindsight goal per window from the same episode's future (RvS-G)."""

@@ -21,20 +21,6 @@ from seqrl.data.episodes import Episodes
 from seqrl.data.targets import flat_discounted_values, flat_returns_to_go, hindsight_goal_indices
 
 
-@dataclass(frozen=True)
-class DataNeeds:
-    """What the data pipeline computes for a head (each head config's `data_needs()`)."""
-
-    context_len: int
-    """K: steps per training window."""
-    discount: Optional[float] = None
-    """Discount of the per-step value (TT's value token); None: no values are computed."""
-    termination_penalty: float = 0.0
-    """Added to a terminating step's reward before values are computed."""
-    hindsight_goals: bool = False
-    """Draw one hindsight goal per window from the same episode's future (RvS-G)."""
-
-
 @dataclass
 class Batch:
     """A batch of K-step windows. attention_mask is 1 where a step is real, 0 on left padding."""

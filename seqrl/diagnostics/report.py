@@ -16,13 +16,12 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 
-from seqrl.config import TrainConfig, parse_json_object
+from seqrl.config import DiagnoseConfig, TrainConfig, parse_json_object
 from seqrl.data.episodes import Episodes
 from seqrl.data.importers import load_source
 from seqrl.diagnostics.oracle import oracle_return
@@ -36,38 +35,6 @@ from seqrl.models.dt import DTConfig
 from seqrl.training.trainer import fit
 
 METHODS = ("naive", "esper", "expected")
-
-
-@dataclass(frozen=True)
-class DiagnoseConfig:
-    """Options of `seqrl diagnose`."""
-
-    env: str = ""
-    """Gymnasium env id to diagnose (e.g. seqrl/Gamble-v0, seqrl/Gridworld-v0)."""
-    env_kwargs: str = "{}"
-    """JSON object of keyword arguments for gymnasium.make."""
-    dataset: Optional[str] = None
-    """Data to diagnose (default: collect random-policy episodes)."""
-    model: Optional[str] = None
-    """A trained return-conditioned model to diagnose (default: train a DT on the data)."""
-    relabel: str = "esper,expected"
-    """Comma-separated fixes to train and compare with the naive model: esper, expected (or none)."""
-    collect_episodes: int = 2000
-    """Random-policy episodes to collect when no --dataset is given."""
-    steps: int = 600
-    """Training steps of each DT."""
-    targets: list[float] = field(default_factory=list, metadata={"nargs": "+"})
-    """Commanded targets (default: 7 evenly spaced over the data's return range)."""
-    episodes: int = 200
-    """Evaluation episodes per target."""
-    horizon: Optional[int] = None
-    """Horizon of the oracle where the env has no time limit."""
-    seed: int = 0
-    """Seed of collection, training and evaluation."""
-    out: str = "models/diagnose"
-    """Output directory: report.json, report.md, calibration.png, and the trained models."""
-    threads: int = 0
-    """torch CPU threads (0: torch's default)."""
 
 
 # the small DT diagnose trains on each (relabelled) dataset: its context is capped by the longest episode

@@ -11,16 +11,6 @@ from torch import nn
 from transformers import GPT2Config, GPT2Model
 from transformers.utils import logging as hf_logging
 
-from seqrl.errors import SeqrlError
-
-
-def check_backbone(embed_dim: int, n_head: int, dropout: float) -> None:
-    """One-line errors for GPT-2 settings every transformer head shares."""
-    if embed_dim < 1 or n_head < 1 or embed_dim % n_head:
-        raise SeqrlError(f"--embed-dim ({embed_dim}) must be a positive multiple of --n-head ({n_head})")
-    if not 0 <= dropout < 1:
-        raise SeqrlError(f"--dropout must be in [0, 1); got {dropout}")
-
 
 def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, activation: str,
                   n_positions: int, attn_dropout: Optional[float] = None) -> GPT2Model:

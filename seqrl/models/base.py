@@ -15,8 +15,8 @@ from typing import Protocol
 import torch
 from torch import nn
 
-from seqrl.data.spec import DataSpec
-from seqrl.data.windows import DataNeeds, FlatEpisodes
+from seqrl.data.spec import DataNeeds, DataSpec
+from seqrl.data.windows import FlatEpisodes
 
 
 class HeadConfig(Protocol):

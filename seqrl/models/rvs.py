@@ -8,7 +8,6 @@ state-independent log-std trained by NLL, the mean (tanh, in [-1, 1] units) used
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import Optional
 
 import torch
@@ -17,41 +16,13 @@ from torch import nn
 
 from seqrl.data.spec import DataSpec
 from seqrl.data.targets import average_reward_to_go
-from seqrl.data.windows import Batch, DataNeeds
+from seqrl.data.windows import Batch
 from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
 from seqrl.models.base import HeadModel, HeadOutput
+from seqrl.models.rvs_config import RvSConfig
 
-CONDITIONINGS = ("reward", "goal", "none")
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian's learned log-std in the NLL
-
-
-@dataclass(frozen=True)
-class RvSConfig:
-    """RvS / BC hyperparameters (defaults: the RvS paper's MLP)."""
-
-    hidden_dim: int = 1024
-    """Width of each hidden layer."""
-    n_layers: int = 2
-    """Number of hidden ReLU layers."""
-    dropout: float = 0.0
-    """Dropout after each hidden layer."""
-    conditioning: str = "reward"
-    """What the policy is conditioned on: reward (RvS-R), goal (RvS-G) or none (BC). Set by --algo."""
-    goal_dims: list[int] = field(default_factory=list)
-    """Observation dimensions that form the goal for RvS-G (empty: the whole observation)."""
-
-    def __post_init__(self) -> None:
-        if self.hidden_dim < 1 or self.n_layers < 0:
-            raise SeqrlError("--hidden-dim must be >= 1 and --n-layers >= 0")
-        if not 0 <= self.dropout < 1:
-            raise SeqrlError(f"--dropout must be in [0, 1); got {self.dropout}")
-        if self.conditioning not in CONDITIONINGS:
-            raise SeqrlError(f"conditioning must be one of {', '.join(CONDITIONINGS)}; got {self.conditioning!r}")
-
-    def data_needs(self) -> DataNeeds:
-        """RvS sees one step (windows of length 1); RvS-G also a hindsight goal per window."""
-        return DataNeeds(context_len=1, hindsight_goals=self.conditioning == "goal")
 
 
 class RvSModel(HeadModel):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
@@ -11,22 +10,6 @@ import torch
 from seqrl.data.targets import average_reward_to_go, decrement_target
 from seqrl.errors import SeqrlError
 from seqrl.models.rvs import RvSModel
-
-
-@dataclass(frozen=True)
-class RewardOptions:
-    """Evaluation options of an RvS-R policy."""
-
-    hold_target: bool = False
-    """RvS-R: keep w = target / H constant (the paper's form) instead of decrementing it by rewards."""
-
-
-@dataclass(frozen=True)
-class GoalOptions:
-    """Evaluation options of an RvS-G policy."""
-
-    goal: Optional[list[float]] = None
-    """RvS-G: the goal, one value per goal dimension (repeat --goal V for each; default: the env's goal)."""
 
 
 class RvSPolicy:

@@ -1,29 +1,37 @@
 """Resumable checkpoints: OUT/checkpoints/step-N.
 
-A checkpoint holds model weights (safetensors), the optimizer state (torch.save of tensors and numbers,
-read back with weights_only=True), scheduler/step state (JSON), and per-process RNG and sampler state
-(safetensors): nothing is unpickled on resume. It is written to a hidden temporary directory and renamed
-into place, so a directory named step-N is always complete. A checkpoint is also a model directory
-(`seqrl eval OUT/checkpoints/step-N`).
+A checkpoint holds model weights, the optimizer's tensors and per-process RNG and sampler state as
+safetensors, and the optimizer's settings, scheduler and step as JSON: no pickle. It is written to a
+hidden temporary directory and renamed into place, and an old one is renamed to a hidden name before it
+is removed, so a directory named step-N is always complete. Hidden leftovers of a killed run are removed
+when the next run starts. A checkpoint is also a model directory (`seqrl eval OUT/checkpoints/step-N`).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from seqrl.data.windows import WindowSampler
 from seqrl.errors import SeqrlError
-from seqrl.hub import save_pretrained, write_model_files
+from seqrl.files import load_tensors, read_json_object
+from seqrl.hub import SAVE_PREFIX, WEIGHTS_NAME, save_pretrained, write_model_files
 
 CHECKPOINT_DIR = "checkpoints"
+OPTIMIZER_TENSORS = "optimizer.safetensors"
+OPTIMIZER_SETTINGS = "optimizer.json"
+LEGACY_OPTIMIZER = "optimizer.pt"  # written by seqrl 0.1 checkpoints: torch.save, read with weights_only=True
+STATE_FILE = "state.json"
+TMP_PREFIX, OLD_PREFIX = ".tmp-step-", ".old-step-"
+FINGERPRINT_BYTES = 1 << 20  # a local dataset's fingerprint hashes its files' sizes and first MiB
 # options a resumed run may change (--steps only with a constant schedule: cosine decays toward --steps)
 RESUME_MAY_DIFFER = {"out", "steps", "resume", "eval_every", "eval_episodes", "eval_target", "log_every", "log_with",
                      "checkpoint_every", "keep_checkpoints", "threads"}
@@ -36,6 +44,77 @@ def checkpoints(out: Path) -> list[Path]:
         return []
     found = [p for p in d.iterdir() if p.is_dir() and p.name.startswith("step-") and p.name[5:].isdigit()]
     return sorted(found, key=lambda p: int(p.name[5:]))
+
+
+def clean_leftovers(out: Path) -> list[Path]:
+    """Remove the hidden directories a killed run leaves: half-written and half-removed checkpoints, and the
+    temporary directories of a model save. -> what was removed."""
+    found = []
+    root = out / CHECKPOINT_DIR
+    if root.is_dir():
+        found += [p for p in root.iterdir() if p.name.startswith((TMP_PREFIX, OLD_PREFIX))]
+    if out.is_dir():
+        found += [p for p in out.iterdir() if p.is_dir() and p.name.startswith(SAVE_PREFIX)]
+    for p in found:
+        shutil.rmtree(p, ignore_errors=True)
+    return found
+
+
+def remove_checkpoint(path: Path) -> None:
+    """Rename to a hidden name first, so a kill mid-removal never leaves a visible, incomplete step-N."""
+    hidden = path.with_name(OLD_PREFIX + path.name[len("step-"):])
+    os.replace(path, hidden)
+    shutil.rmtree(hidden, ignore_errors=True)
+
+
+def optimizer_files(state: dict[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """An optimizer state_dict as (tensors for safetensors, JSON settings): per-parameter tensors become
+    "state.{index}.{name}"; numbers and the param groups go to JSON, tuples remembered as such."""
+    tensors, numbers = {}, {}
+    for index, per_param in state["state"].items():
+        for name, value in per_param.items():
+            if torch.is_tensor(value):
+                tensors[f"state.{index}.{name}"] = value.detach().cpu().contiguous()
+            else:
+                numbers[f"{index}.{name}"] = value
+    tuples = sorted({k for g in state["param_groups"] for k, v in g.items() if isinstance(v, tuple)})
+    return tensors, {"param_groups": state["param_groups"], "numbers": numbers, "tuples": tuples}
+
+
+def optimizer_state(tensors: dict[str, torch.Tensor], settings: dict[str, Any]) -> dict[str, Any]:
+    """The inverse of optimizer_files."""
+    state: dict[int, dict[str, Any]] = {}
+    for key, value in tensors.items():
+        _, index, name = key.split(".", 2)
+        state.setdefault(int(index), {})[name] = value
+    for key, value in settings["numbers"].items():
+        index, name = key.split(".", 1)
+        state.setdefault(int(index), {})[name] = value
+    groups = [{k: tuple(v) if k in settings["tuples"] else v for k, v in g.items()} for g in settings["param_groups"]]
+    return {"state": state, "param_groups": groups}
+
+
+def dataset_fingerprint(source: str) -> Optional[str]:
+    """sha256 over a local dataset's files (relative path, size, first MiB); None for ids that are not paths."""
+    path = Path(source)
+    if not path.exists():
+        return None
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    digest = hashlib.sha256()
+    for p in files:
+        digest.update(f"{p.relative_to(path) if path.is_dir() else p.name}:{p.stat().st_size}:".encode())
+        with open(p, "rb") as fh:
+            digest.update(fh.read(FINGERPRINT_BYTES))
+    return digest.hexdigest()
+
+
+def same_source(a: Any, b: Any) -> bool:
+    """Two dataset sources name the same data: equal text, or paths that resolve to the same place."""
+    if a == b:
+        return True
+    if isinstance(a, str) and isinstance(b, str) and Path(a).exists() and Path(b).exists():
+        return Path(a).resolve() == Path(b).resolve()
+    return False
 
 
 def _rng_state(sampler: WindowSampler) -> dict[str, torch.Tensor]:
@@ -52,7 +131,7 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
     """Write OUT/checkpoints/step-N atomically (temporary directory, then rename); keep the newest `keep`."""
     root = out / CHECKPOINT_DIR
     final = root / f"step-{step}"
-    tmp = root / f".tmp-step-{step}"
+    tmp = root / f"{TMP_PREFIX}{step}"
     if accelerator.is_main_process:
         if tmp.exists():
             shutil.rmtree(tmp)
@@ -61,20 +140,23 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
     save_file(_rng_state(sampler), str(tmp / f"rng-{accelerator.process_index}.safetensors"))
     if accelerator.is_main_process:
         write_model_files(accelerator.unwrap_model(model), tmp, {**training_dict, "trained_steps": step})
-        torch.save(optimizer.state_dict(), tmp / "optimizer.pt")
+        tensors, settings = optimizer_files(optimizer.state_dict())
+        save_file(tensors, str(tmp / OPTIMIZER_TENSORS))
+        (tmp / OPTIMIZER_SETTINGS).write_text(json.dumps(settings))
         state = {"step": step, "scheduler": scheduler.state_dict(), "training": training_dict,
-                 "model": model_dict, "num_processes": accelerator.num_processes}
+                 "model": model_dict, "num_processes": accelerator.num_processes,
+                 "dataset_fingerprint": dataset_fingerprint(training_dict["dataset"])}
         if accelerator.scaler is not None:
             state["scaler"] = accelerator.scaler.state_dict()
-        (tmp / "state.json").write_text(json.dumps(state))
+        (tmp / STATE_FILE).write_text(json.dumps(state))
     accelerator.wait_for_everyone()
     if accelerator.is_main_process:
         if final.exists():
-            shutil.rmtree(final)
+            remove_checkpoint(final)
         os.replace(tmp, final)
         save_pretrained(accelerator.unwrap_model(model), out, {**training_dict, "trained_steps": step})
         for old in checkpoints(out)[:-keep]:
-            shutil.rmtree(old, ignore_errors=True)
+            remove_checkpoint(old)
     accelerator.wait_for_everyone()
     return final
 
@@ -85,29 +167,50 @@ def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, sc
 
     A model option the checkpoint does not record (added to seqrl after it was written) counts as its default.
     """
-    state = json.loads((path / "state.json").read_text())
+    state = read_json_object(path / STATE_FILE)
     defaults = {f.name: f.default for f in dataclasses.fields(model_cfg) if f.default is not dataclasses.MISSING}
     saved_model = json.loads(json.dumps({**defaults, **state["model"]})) if "model" in state else {}
     saved = {**state["training"], **saved_model}
     model_dict = dataclasses.asdict(model_cfg)
     current = {**training_dict, **(json.loads(json.dumps(model_dict)) if "model" in state else {})}
     may_differ = RESUME_MAY_DIFFER - ({"steps"} if training_dict["schedule"] == "cosine" else set())
-    changed = [k for k in current if k not in may_differ and saved.get(k) != current[k]]
+    changed = [k for k in current if k not in may_differ and saved.get(k) != current[k]
+               and not (k == "dataset" and same_source(saved.get(k), current[k]))]
     if changed:
         raise SeqrlError("--resume with different options than the checkpoint: "
                          + ", ".join(f"--{k.replace('_', '-')} {saved.get(k)!r} -> {current[k]!r}"
                                      for k in changed))
+    fingerprint = state.get("dataset_fingerprint")
+    if fingerprint is not None and dataset_fingerprint(training_dict["dataset"]) not in (None, fingerprint):
+        raise SeqrlError(f"--resume: the data at {training_dict['dataset']} differs from the data {path.name} was "
+                         "trained on (its files changed); pass the original data or a new --out")
     if state["num_processes"] != accelerator.num_processes:
         raise SeqrlError(f"checkpoint was written by {state['num_processes']} processes, this run has "
                          f"{accelerator.num_processes}")
-    accelerator.unwrap_model(model).load_state_dict(load_file(str(path / "model.safetensors")))
-    optimizer.load_state_dict(torch.load(path / "optimizer.pt", map_location="cpu", weights_only=True))
+    accelerator.unwrap_model(model).load_state_dict(load_tensors(path / WEIGHTS_NAME))
+    optimizer.load_state_dict(read_optimizer(path))
     scheduler.load_state_dict(state["scheduler"])
     if accelerator.scaler is not None and "scaler" in state:
         accelerator.scaler.load_state_dict(state["scaler"])
-    rng = load_file(str(path / f"rng-{accelerator.process_index}.safetensors"))
+    rng = load_tensors(path / f"rng-{accelerator.process_index}.safetensors")
     torch.set_rng_state(rng["torch_cpu"])
     sampler.load_state_dict({"generator": rng["sampler"]})
     if torch.cuda.is_available():
         torch.cuda.set_rng_state_all([rng[k] for k in sorted(rng) if k.startswith("torch_cuda_")])
     return int(state["step"])
+
+
+def read_optimizer(path: Path) -> dict[str, Any]:
+    """The optimizer state of checkpoint `path` (safetensors + JSON; a seqrl 0.1 optimizer.pt read with
+    weights_only=True, whose refusal of a non-tensor payload is a one-line error)."""
+    if (path / OPTIMIZER_TENSORS).is_file() or not (path / LEGACY_OPTIMIZER).is_file():
+        settings = read_json_object(path / OPTIMIZER_SETTINGS)
+        try:
+            return optimizer_state(load_tensors(path / OPTIMIZER_TENSORS), settings)
+        except (KeyError, ValueError, TypeError) as e:
+            raise SeqrlError(f"{path / OPTIMIZER_SETTINGS} is corrupt (bad optimizer state: {e})") from None
+    try:
+        return torch.load(path / LEGACY_OPTIMIZER, map_location="cpu", weights_only=True)
+    except Exception as e:  # pickle.UnpicklingError for a payload that is not plain tensors, EOFError, ...
+        raise SeqrlError(f"{path / LEGACY_OPTIMIZER} is not trusted or is corrupt: it holds more than tensors and "
+                         f"numbers, or is cut off ({type(e).__name__}); delete the checkpoint to start over") from None

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -18,7 +20,7 @@ from typing import Any, Optional
 import numpy as np
 import torch
 
-from seqrl.config import TrainConfig, check_choice, check_positive, to_jsonable
+from seqrl.config import TrainConfig, check_choice, check_finite_fields, check_positive, to_jsonable
 from seqrl.data.episodes import Episodes
 from seqrl.data.importers import load_source
 from seqrl.data.spec import DataSpec
@@ -26,9 +28,10 @@ from seqrl.data.targets import top_percent_episodes
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.evaluation.evaluate import evaluate
+from seqrl.files import write_atomic
 from seqrl.heads import get_head
 from seqrl.hub import save_pretrained
-from seqrl.training.checkpoints import CHECKPOINT_DIR, checkpoints, load_checkpoint, save_checkpoint
+from seqrl.training.checkpoints import CHECKPOINT_DIR, checkpoints, clean_leftovers, load_checkpoint, save_checkpoint
 from seqrl.training.optim import lr_factor, param_groups
 
 METRICS_FILE = "metrics.jsonl"
@@ -68,6 +71,9 @@ def check_train_config(cfg: TrainConfig) -> None:
     check_choice(cfg.window_anchor, ("end", "start"), "--window-anchor")
     if not 0 <= cfg.betas[0] < 1 or not 0 <= cfg.betas[1] < 1:
         raise SeqrlError(f"--betas must lie in [0, 1); got {cfg.betas}")
+    check_finite_fields(cfg)
+    if cfg.mixed_precision == "fp16" and not torch.cuda.is_available():
+        raise SeqrlError("--mixed-precision fp16 needs a CUDA GPU (autocast on the CPU runs bf16); use bf16 or no")
 
 
 def make_accelerator(cfg: TrainConfig, out: Path) -> Any:
@@ -133,9 +139,11 @@ def setup(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> 
     head = get_head(cfg.algo)
     if not isinstance(model_cfg, head.config_cls):
         raise SeqrlError(f"--algo {cfg.algo} needs a {head.config_cls.__name__}")
+    check_finite_fields(model_cfg)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
+    clean_leftovers(out)
     existing = checkpoints(out)
     if existing and not cfg.resume:
         raise SeqrlError(f"{out} already holds a run (checkpoint {existing[-1].name}); pass --resume or a new --out")
@@ -173,26 +181,41 @@ def setup(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> 
         out.mkdir(parents=True, exist_ok=True)
         save_pretrained(accelerator.unwrap_model(model), out, {**run.training_dict, "trained_steps": start})
         _truncate_metrics(out / METRICS_FILE, start)
+    if cfg.warmup_steps > cfg.steps and run.main:
+        print(f"warning: --warmup-steps {cfg.warmup_steps} exceeds --steps {cfg.steps}: the learning rate never "
+              f"reaches --lr (it ends at {cfg.steps / cfg.warmup_steps:.2%} of it)", file=sys.stderr)
     if run.tracking:
         accelerator.init_trackers(out.name, config={k: str(v) if isinstance(v, (list, tuple, dict)) else v
                                                    for k, v in run.training_dict.items()})
     return run, start
 
 
-def train_step(run: Run, window: LogWindow) -> None:
-    """One optimizer step over cfg.grad_accum micro-batches; adds each micro-batch's loss to `window`."""
+def train_step(run: Run, window: LogWindow, step: int) -> None:
+    """Optimizer step `step` (0-based) over cfg.grad_accum micro-batches; adds each micro-batch's loss to
+    `window`. A loss that is NaN or infinite stops the run before it reaches the weights."""
     cfg, accelerator, model = run.cfg, run.accelerator, run.model
     for _ in range(cfg.grad_accum):
         batch = run.sampler.sample().to(accelerator.device)
         with accelerator.accumulate(model):
             output = model(batch)
+            loss = float(output.loss.detach())
+            if not math.isfinite(loss):
+                raise SeqrlError(diverged_message(run, step + 1, loss))
             accelerator.backward(output.loss)
             if accelerator.sync_gradients and cfg.grad_clip > 0:
                 accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             run.optimizer.step()
             run.optimizer.zero_grad(set_to_none=True)
-        window.add(float(output.loss.detach()), {k: float(v) for k, v in output.metrics.items()})
+        window.add(loss, {k: float(v) for k, v in output.metrics.items()})
     run.scheduler.step()
+
+
+def diverged_message(run: Run, step: int, loss: float) -> str:
+    kept = checkpoints(run.out)
+    where = (f"{run.out} holds the model of the last checkpoint, {kept[-1].name}" if kept
+             else "no checkpoint was written yet")
+    return (f"training diverged at step {step}: the loss is {loss}; {where} (try a lower --lr, --grad-clip, or "
+            f"check --return-scale)")
 
 
 def log_metrics(run: Run, metrics: dict[str, float], step: int) -> None:
@@ -240,7 +263,7 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
     bar = tqdm(total=cfg.steps, initial=start, disable=not run.main, dynamic_ncols=True, desc=f"train {cfg.algo}")
     window = LogWindow()
     for step in range(start, cfg.steps):
-        train_step(run, window)
+        train_step(run, window, step)
         done = step + 1
         bar.update(1)
         if done % cfg.log_every == 0 or done == cfg.steps:
@@ -264,8 +287,20 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop metric lines past `step` (left by a run killed after its last checkpoint)."""
+    """Drop metric lines past `step` (left by a run killed after its last checkpoint), and a torn last line
+    (what a kill, a power loss or a full disk leaves), with a warning."""
     if not path.is_file():
         return
-    lines = [ln for ln in path.read_text().splitlines() if ln and json.loads(ln)["step"] <= step]
-    path.write_text("".join(ln + "\n" for ln in lines))
+    lines = path.read_text().splitlines()
+    kept = []
+    for i, line in enumerate(lines):
+        try:
+            record = json.loads(line) if line else None
+        except json.JSONDecodeError:
+            if i < len(lines) - 1:
+                raise SeqrlError(f"{path} is corrupt at line {i + 1} (not JSON); move it away to resume") from None
+            print(f"warning: dropped a torn last line of {path}", file=sys.stderr)
+            continue
+        if isinstance(record, dict) and record.get("step", step + 1) <= step:
+            kept.append(line)
+    write_atomic(path, "".join(ln + "\n" for ln in kept))
