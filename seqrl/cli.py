@@ -28,6 +28,7 @@ from seqrl.config import (
     parse_json_object,
 )
 from seqrl.errors import SeqrlError
+from seqrl.files import write_atomic
 
 
 def cmd_train(argv: Sequence[str], prog: str) -> int:
@@ -77,8 +78,18 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
         # headless MuJoCo rendering; the default GLFW backend aborts the process on a machine without a display
         os.environ.setdefault("MUJOCO_GL", "egl")
     from seqrl.evaluation.evaluate import evaluate, format_table
-    from seqrl.hub import EVAL_RESULTS_NAME, resolve_model_dir
+    from seqrl.hub import EVALS_DIR
 
+    outputs = [Path(cfg.json)] if cfg.json else []
+    if cfg.save_eval is not None:
+        if not Path(cfg.model).is_dir():
+            raise SeqrlError("--save-eval needs a local model directory (MODEL is a Hub repo id); use --json")
+        if not cfg.save_eval or "/" in cfg.save_eval or cfg.save_eval.startswith("."):
+            raise SeqrlError(f"--save-eval takes a plain name (no '/', not starting with '.'); got {cfg.save_eval!r}")
+        outputs.append(Path(cfg.model) / EVALS_DIR / f"{cfg.save_eval}.json")
+    for path in outputs:
+        if path.is_dir():
+            raise SeqrlError(f"cannot write {path}: it is a directory")
     model, env_id, env_kwargs = _rollout_setup(cfg)
     targets = list(cfg.target) + [denormalize(s, model.spec) for s in cfg.target_normalized]
     targets = targets or [model.spec.return_max]
@@ -87,19 +98,31 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
                        policy_options=given_options(option_classes, ns))
     print(format_table(results))
     text = json.dumps(results, indent=2)
-    if cfg.json:
-        Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
-        _write_atomic(Path(cfg.json), text)
-    model_dir = resolve_model_dir(cfg.model)
-    if os.access(model_dir, os.W_OK) and Path(cfg.model).is_dir():
-        _write_atomic(model_dir / EVAL_RESULTS_NAME, text)  # the Hub card's model-index reads this
+    for path in outputs:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, text)
+        print(f"wrote {path}")
     return 0
+
+
+def check_rollout_counts(episodes: int, num_envs: int, seeds: Sequence[int], threads: int,
+                         max_episode_steps: Optional[int]) -> None:
+    """One-line errors for counts a rollout cannot use."""
+    if episodes <= 0 or num_envs <= 0:
+        raise SeqrlError(f"--episodes and --num-envs must be > 0; got {episodes} and {num_envs}")
+    if any(s < 0 for s in seeds):
+        raise SeqrlError(f"seeds must be >= 0 (gymnasium resets take non-negative seeds); got {list(seeds)}")
+    if threads < 0:
+        raise SeqrlError(f"--threads must be >= 0 (0: torch's default); got {threads}")
+    if max_episode_steps is not None and max_episode_steps < 1:
+        raise SeqrlError(f"--max-episode-steps must be >= 1 (leave it out for the env's own limit); "
+                         f"got {max_episode_steps}")
 
 
 def _rollout_setup(cfg: RolloutConfig) -> tuple:
     """Checks, threads, the model, and its env id and kwargs (the model's own unless --env is given)."""
-    if cfg.episodes <= 0 or cfg.num_envs <= 0:
-        raise SeqrlError("--episodes and --num-envs must be > 0")
+    check_rollout_counts(cfg.episodes, cfg.num_envs, list(getattr(cfg, "seeds", [getattr(cfg, "seed", 0)])),
+                         cfg.threads, cfg.max_episode_steps)
     env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
     if cfg.threads:
         import torch
@@ -177,6 +200,7 @@ def cmd_collect(argv: Sequence[str], prog: str) -> int:
     cfg = config_from_args(CollectConfig, parser.parse_args(argv))
     if not cfg.env:
         raise SeqrlError("--env is required")
+    check_rollout_counts(cfg.episodes, cfg.num_envs, [cfg.seed], 0, cfg.max_episode_steps)
     from seqrl.evaluation.collect import collect
 
     path, data = collect(cfg.env, cfg.policy, cfg.episodes, cfg.out or None, cfg.seed, cfg.num_envs,
@@ -221,10 +245,12 @@ def cmd_push(argv: Sequence[str], prog: str) -> int:
     parser.add_argument("model", help="A saved model directory.")
     parser.add_argument("--repo-id", required=True, help="user/name on the Hugging Face Hub.")
     parser.add_argument("--private", action="store_true", help="Create the repo as private.")
+    parser.add_argument("--eval", default=None, dest="eval_name",
+                        help="The saved evaluation (MODEL/evals/NAME.json) the card reports (default: the newest).")
     ns = parser.parse_args(argv)
     from seqrl.hub import push_to_hub
 
-    files = push_to_hub(ns.model, ns.repo_id, ns.private)
+    files = push_to_hub(ns.model, ns.repo_id, ns.private, eval_name=ns.eval_name)
     print(f"pushed {', '.join(files)} to https://huggingface.co/{ns.repo_id}")
     return 0
 
@@ -243,12 +269,6 @@ def denormalize(score: float, spec) -> float:
 def _print_summary(s: dict) -> None:
     for k, v in s.items():
         print(f"{k:>20}  {v if not isinstance(v, float) else f'{v:.2f}'}")
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def main(argv: Optional[Sequence[str]] = None, prog: str = "seqrl") -> int:

@@ -115,6 +115,9 @@ class EvalConfig(RolloutConfig):
     """Episode i is reset with seed + i, so results do not depend on --num-envs."""
     json: Optional[str] = None
     """Write the results (one object per target) to this JSON file."""
+    save_eval: Optional[str] = None
+    """Also keep the results as MODEL/evals/NAME.json (a local model), where `seqrl push` finds them for the
+    model card; nothing is written into the model directory otherwise."""
     video: Optional[str] = None
     """Record the first episode of each target as MP4 into this directory (needs a renderer)."""
 

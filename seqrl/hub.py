@@ -21,12 +21,12 @@ from safetensors.torch import save_file
 from seqrl import __version__
 from seqrl.data.spec import DataSpec
 from seqrl.errors import SeqrlError
-from seqrl.files import load_tensors, read_json_object
+from seqrl.files import load_tensors, read_json, read_json_object
 from seqrl.heads import algo_of, get_head
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
-EVAL_RESULTS_NAME = "eval_results.json"
+EVALS_DIR = "evals"  # MODEL/evals/NAME.json: one file per `seqrl eval --save-eval NAME`
 SAVE_PREFIX = ".save-"  # save_pretrained's temporary directory inside the model directory
 
 
@@ -69,7 +69,7 @@ def resolve_model_dir(path_or_repo_id: str) -> Path:
 
     try:
         local = snapshot_download(path_or_repo_id, allow_patterns=[CONFIG_NAME, WEIGHTS_NAME, "README.md",
-                                                                    EVAL_RESULTS_NAME])
+                                                                    f"{EVALS_DIR}/*.json"])
     except Exception as e:  # offline, missing repo, auth: one line either way
         raise SeqrlError(f"cannot download model {path_or_repo_id!r} from the Hub: {type(e).__name__}: "
                          f"{str(e).splitlines()[0] if str(e) else ''}") from None
@@ -140,20 +140,34 @@ def model_card_text(config: dict[str, Any], eval_results: Optional[list[dict[str
     return "\n".join(lines)
 
 
-def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = None) -> list[str]:
-    """Upload config, weights, eval results and a generated card as one commit; returns the files sent."""
+def eval_run(directory: Path, name: Optional[str] = None) -> Optional[Path]:
+    """The saved evaluation `name` of a model directory (default: the newest), or None when it has none."""
+    if name is not None:
+        path = directory / EVALS_DIR / f"{name}.json"
+        if not path.is_file():
+            raise SeqrlError(f"{path} does not exist: save it with `seqrl eval {directory} --save-eval {name}`")
+        return path
+    runs = sorted((directory / EVALS_DIR).glob("*.json"), key=lambda p: p.stat().st_mtime)
+    return runs[-1] if runs else None
+
+
+def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = None,
+                eval_name: Optional[str] = None) -> list[str]:
+    """Upload config, weights, one saved evaluation (`eval_name`, default: the newest) and a generated card
+    as one commit; returns the files sent."""
     from huggingface_hub import CommitOperationAdd, HfApi
 
     directory = resolve_model_dir(model_dir)
-    config = json.loads((directory / CONFIG_NAME).read_text())
-    results_path = directory / EVAL_RESULTS_NAME
-    results = json.loads(results_path.read_text()) if results_path.is_file() else None
+    config = read_json_object(directory / CONFIG_NAME)
+    results_path = eval_run(directory, eval_name)
+    results = read_json(results_path) if results_path is not None else None
     card = model_card_text(config, results, repo_id).encode()
     ops = [CommitOperationAdd(path_in_repo=CONFIG_NAME, path_or_fileobj=str(directory / CONFIG_NAME)),
            CommitOperationAdd(path_in_repo=WEIGHTS_NAME, path_or_fileobj=str(directory / WEIGHTS_NAME)),
            CommitOperationAdd(path_in_repo="README.md", path_or_fileobj=card)]
-    if results is not None:
-        ops.append(CommitOperationAdd(path_in_repo=EVAL_RESULTS_NAME, path_or_fileobj=str(results_path)))
+    if results_path is not None:
+        ops.append(CommitOperationAdd(path_in_repo=f"{EVALS_DIR}/{results_path.name}",
+                                      path_or_fileobj=str(results_path)))
     api = api or HfApi()
     try:
         api.create_repo(repo_id, exist_ok=True, private=private)

@@ -241,4 +241,4 @@ def test_file_system_errors_are_one_line(trained, tmp_path):
     (tmp_path / "adir").mkdir()
     r = seqrl("eval", trained, "--target", "-5", "--episodes", "1", "--json", tmp_path / "adir")
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
-    assert "Is a directory" in r.stderr
+    assert "adir: it is a directory" in r.stderr and list((tmp_path / "adir").iterdir()) == []

@@ -8,7 +8,7 @@ from huggingface_hub import ModelCard
 
 from seqrl.data.spec import DataSpec
 from seqrl.errors import SeqrlError
-from seqrl.hub import EVAL_RESULTS_NAME, from_pretrained, push_to_hub, save_pretrained
+from seqrl.hub import EVALS_DIR, from_pretrained, push_to_hub, save_pretrained
 from seqrl.models.dt import DecisionTransformer
 from tests.conftest import TINY_DT
 
@@ -32,14 +32,17 @@ def saved(synthetic, tmp_path):
     save_pretrained(model, tmp_path / "m")
     results = [{"target_return": 3600.0, "returns": [1500.0, 1700.0], "mean_return": 1600.0, "std_return": 100.0,
                 "normalized_score": 49.8, "episodes": 2, "env_id": "Hopper-v5", "seed": 0}]
-    (tmp_path / "m" / EVAL_RESULTS_NAME).write_text(json.dumps(results))
+    (tmp_path / "m" / EVALS_DIR).mkdir()
+    (tmp_path / "m" / EVALS_DIR / "paper.json").write_text(json.dumps(results))
+    smoke = [{**results[0], "mean_return": 5.0, "episodes": 1}]
+    (tmp_path / "m" / EVALS_DIR / "smoke.json").write_text(json.dumps(smoke))
     return tmp_path / "m"
 
 
 def test_push_sends_config_weights_card_and_results(saved, tmp_path):
     api = FakeApi()
-    files = push_to_hub(str(saved), "user/dt-hopper", api=api)
-    assert files == ["config.json", "model.safetensors", "README.md", EVAL_RESULTS_NAME]
+    files = push_to_hub(str(saved), "user/dt-hopper", api=api, eval_name="paper")
+    assert files == ["config.json", "model.safetensors", "README.md", "evals/paper.json"]
     (_, repo), (_, repo2, ops) = api.calls
     assert repo == repo2 == "user/dt-hopper"
     card_bytes = next(op.path_or_fileobj for op in ops if op.path_in_repo == "README.md")
@@ -51,6 +54,15 @@ def test_push_sends_config_weights_card_and_results(saved, tmp_path):
     assert data["datasets"] == ["user/hopper-data"]
     metrics = data["model-index"][0]["results"][0]["metrics"]
     assert metrics[0]["value"] == "1600.00 +/- 100.00" and metrics[1]["value"] == 49.8
+
+
+def test_push_takes_the_newest_saved_evaluation_unless_named(saved):
+    import os
+
+    os.utime(saved / EVALS_DIR / "paper.json", (1, 1))  # smoke.json is now the newer one
+    assert push_to_hub(str(saved), "user/x", api=FakeApi())[-1] == "evals/smoke.json"
+    with pytest.raises(SeqrlError, match="nope.json does not exist"):
+        push_to_hub(str(saved), "user/x", api=FakeApi(), eval_name="nope")
 
 
 def test_load_from_a_downloaded_snapshot(saved, monkeypatch):

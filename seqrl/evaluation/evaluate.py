@@ -9,8 +9,48 @@ import numpy as np
 import torch
 
 from seqrl.data.scores import normalized_score
+from seqrl.data.spec import DataSpec
+from seqrl.envs import make_env, observation_space
+from seqrl.errors import SeqrlError
 from seqrl.evaluation.rollout import rollout
 from seqrl.heads import make_policy
+
+
+def env_mismatches(spec: DataSpec, env: Any) -> list[str]:
+    """How the env's observation and action spaces differ from what the model was trained on (empty: none)."""
+    import gymnasium as gym
+
+    obs_space, act_space = observation_space(env), env.action_space
+    found = []
+    obs_dim = int(obs_space.n) if isinstance(obs_space, gym.spaces.Discrete) else int(np.prod(obs_space.shape))
+    if obs_dim != spec.obs_dim:
+        found.append(f"observations have {obs_dim} values, the model's {spec.obs_dim}")
+    discrete = isinstance(act_space, gym.spaces.Discrete)
+    if discrete != spec.discrete:
+        found.append(f"actions are {'discrete' if discrete else 'continuous'}, the model's "
+                     f"{'discrete' if spec.discrete else 'continuous'}")
+    elif discrete and int(act_space.n) != spec.num_actions:
+        found.append(f"{act_space.n} actions, the model's {spec.num_actions}")
+    elif not discrete:
+        if int(np.prod(act_space.shape)) != spec.act_dim:
+            found.append(f"actions have {int(np.prod(act_space.shape))} dimensions, the model's {spec.act_dim}")
+        elif not (np.allclose(act_space.low, spec.action_low) and np.allclose(act_space.high, spec.action_high)):
+            found.append(f"action bounds {np.asarray(act_space.low).tolist()}..{np.asarray(act_space.high).tolist()}"
+                         f", the model's {spec.action_low}..{spec.action_high}")
+    return found
+
+
+def check_env(spec: DataSpec, env_id: str, env_kwargs: Optional[dict[str, Any]],
+              max_episode_steps: Optional[int]) -> None:
+    """A one-line error before the first step when `env_id` is not an env the model can act in."""
+    env = make_env(env_id, env_kwargs, max_episode_steps)
+    try:
+        found = env_mismatches(spec, env)
+    finally:
+        env.close()
+    if found:
+        trained = f" (trained on {spec.env_id})" if spec.env_id else ""
+        raise SeqrlError(f"{env_id} does not fit this model{trained}: " + "; ".join(found))
 
 
 def evaluate(model: torch.nn.Module, env_id: str, targets: list[float], episodes: int = 10, num_envs: int = 10,
@@ -18,6 +58,7 @@ def evaluate(model: torch.nn.Module, env_id: str, targets: list[float], episodes
              video_dir: Optional[str] = None, policy_options: Optional[dict[str, Any]] = None) -> list[dict[str, Any]]:
     """Roll out `episodes` episodes per target; targets are raw returns, decremented by each reward."""
     spec = model.spec
+    check_env(spec, env_id, env_kwargs, max_episode_steps)
     results = []
     for target in targets:
         policy = make_policy(model, max(1, min(num_envs, episodes)), **(policy_options or {}))
