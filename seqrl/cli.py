@@ -247,11 +247,16 @@ def cmd_push(argv: Sequence[str], prog: str) -> int:
     parser.add_argument("--private", action="store_true", help="Create the repo as private.")
     parser.add_argument("--eval", default=None, dest="eval_name",
                         help="The saved evaluation (MODEL/evals/NAME.json) the card reports (default: the newest).")
+    parser.add_argument("--dry-run", default=None, metavar="DIR",
+                        help="Write exactly the files that would be uploaded into the new directory DIR; no network.")
     ns = parser.parse_args(argv)
     from seqrl.hub import push_to_hub
 
-    files = push_to_hub(ns.model, ns.repo_id, ns.private, eval_name=ns.eval_name)
-    print(f"pushed {', '.join(files)} to https://huggingface.co/{ns.repo_id}")
+    files = push_to_hub(ns.model, ns.repo_id, ns.private, eval_name=ns.eval_name, dry_run=ns.dry_run)
+    if ns.dry_run:
+        print(f"wrote {', '.join(files)} to {ns.dry_run} (dry run: nothing uploaded)")
+    else:
+        print(f"pushed {', '.join(files)} to https://huggingface.co/{ns.repo_id}")
     return 0
 
 

@@ -22,7 +22,7 @@ from seqrl import __version__
 from seqrl.data.spec import DataSpec
 from seqrl.errors import SeqrlError
 from seqrl.files import load_tensors, read_json, read_json_object
-from seqrl.heads import algo_of, get_head
+from seqrl.heads import HEADS, algo_of, get_head
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
@@ -80,6 +80,9 @@ def from_pretrained(path_or_repo_id: str) -> torch.nn.Module:
     """Load a model saved by `save_pretrained` from a directory or a Hub repo id (eval mode)."""
     directory = resolve_model_dir(path_or_repo_id)
     cfg = read_json_object(directory / CONFIG_NAME)
+    if cfg.get("algo") not in HEADS:
+        raise SeqrlError(f"{directory / CONFIG_NAME} is not a seqrl model config: algo {cfg.get('algo')!r} is none "
+                         f"of {', '.join(HEADS)}")
     try:
         head = get_head(cfg["algo"])
         names = {f.name for f in dataclasses.fields(head.config_cls)}
@@ -152,9 +155,10 @@ def eval_run(directory: Path, name: Optional[str] = None) -> Optional[Path]:
 
 
 def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = None,
-                eval_name: Optional[str] = None) -> list[str]:
+                eval_name: Optional[str] = None, dry_run: Optional[str] = None) -> list[str]:
     """Upload config, weights, one saved evaluation (`eval_name`, default: the newest) and a generated card
-    as one commit; returns the files sent."""
+    as one commit; returns the files sent. dry_run: write exactly those files into that new directory
+    instead (no network)."""
     from huggingface_hub import CommitOperationAdd, HfApi
 
     directory = resolve_model_dir(model_dir)
@@ -168,6 +172,9 @@ def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = 
     if results_path is not None:
         ops.append(CommitOperationAdd(path_in_repo=f"{EVALS_DIR}/{results_path.name}",
                                       path_or_fileobj=str(results_path)))
+    if dry_run is not None:
+        write_dry_run(Path(dry_run), ops)
+        return [op.path_in_repo for op in ops]
     api = api or HfApi()
     try:
         api.create_repo(repo_id, exist_ok=True, private=private)
@@ -176,3 +183,22 @@ def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = 
         reason = str(e).splitlines()[0] if str(e) else ""
         raise SeqrlError(f"push to {repo_id!r} failed: {type(e).__name__}: {reason}") from None
     return [op.path_in_repo for op in ops]
+
+
+def write_dry_run(directory: Path, ops: list[Any]) -> None:
+    """The files of a Hub commit written locally: the directory appears only once complete."""
+    if directory.exists():
+        raise SeqrlError(f"--dry-run {directory} already exists; choose a new directory")
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    try:
+        for op in ops:
+            target = tmp / op.path_in_repo
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if isinstance(op.path_or_fileobj, bytes):
+                target.write_bytes(op.path_or_fileobj)
+            else:
+                shutil.copyfile(op.path_or_fileobj, target)
+        os.replace(tmp, directory)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -79,6 +79,64 @@ def test_incomplete_checkpoint_is_ignored(synthetic, tmp_path):
     assert [p.name for p in checkpoints(out)] == ["step-3"]
 
 
+def test_leftovers_of_a_killed_run_are_removed_and_resume_is_exact(synthetic, tmp_path, capsys):
+    straight = tmp_path / "straight"
+    fit(cfg(straight), TINY_DT, synthetic)
+    out = tmp_path / "run"
+    fit(cfg(out, steps=3), TINY_DT, synthetic)
+    (out / "checkpoints" / ".tmp-step-6").mkdir()  # a kill while writing step-6
+    (out / "checkpoints" / ".old-step-0").mkdir()  # a kill while removing an old checkpoint
+    (out / ".save-abc").mkdir()  # a kill inside save_pretrained
+    with open(out / "metrics.jsonl", "a") as f:
+        f.write('{"step": 4, "lo')  # a torn last line
+    fit(cfg(out, resume=True), TINY_DT, synthetic)
+    assert "dropped a torn last line" in capsys.readouterr().err
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step-3", "step-6"]
+    assert not list(out.glob(".save-*"))
+    for k, v in weights(straight).items():
+        assert torch.equal(v, weights(out)[k]), k
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [2, 3, 4, 6]  # 3: the end of the first run; the torn line is gone
+
+
+def test_a_non_finite_loss_stops_training_and_keeps_the_last_checkpoint(synthetic, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    fit(cfg(out, steps=3), TINY_DT, synthetic)
+    kept = weights(out)
+    from seqrl.models.dt import DecisionTransformer
+
+    forward = DecisionTransformer.forward
+
+    def poisoned(self, batch):
+        output = forward(self, batch)
+        output.loss = output.loss * float("nan")
+        return output
+
+    monkeypatch.setattr(DecisionTransformer, "forward", poisoned)
+    with pytest.raises(SeqrlError, match="training diverged at step 4: the loss is nan; .* step-3"):
+        fit(cfg(out, resume=True), TINY_DT, synthetic)
+    assert [p.name for p in checkpoints(out)] == ["step-3"]
+    for k, v in kept.items():
+        assert torch.equal(v, weights(out)[k]), k
+
+
+def test_optimizer_state_round_trips_through_safetensors_and_json():
+    from seqrl.training.checkpoints import optimizer_files, optimizer_state
+
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.AdamW([{"params": [model.weight], "weight_decay": 0.1}, {"params": [model.bias]}],
+                            betas=(0.8, 0.9))
+    model(torch.randn(4, 3)).sum().backward()
+    opt.step()
+    tensors, settings = optimizer_files(opt.state_dict())
+    back = optimizer_state(tensors, json.loads(json.dumps(settings)))
+    want = opt.state_dict()
+    assert back["param_groups"] == want["param_groups"]
+    for i, per_param in want["state"].items():
+        for name, value in per_param.items():
+            assert torch.equal(back["state"][i][name], value), (i, name)
+
+
 def test_refuses_to_overwrite_a_run_and_checks_resume_options(synthetic, tmp_path):
     out = tmp_path / "run"
     fit(cfg(out, steps=3), TINY_DT, synthetic)

@@ -109,7 +109,11 @@ class Episodes:
         path = Path(path)
         if not (path / METADATA_FILE).is_file():
             raise SeqrlError(f"{path} is not a seqrl dataset (no {METADATA_FILE})")
-        ds = datasets.load_from_disk(str(path / "episodes")).with_format("numpy")
+        try:
+            ds = datasets.load_from_disk(str(path / "episodes")).with_format("numpy")
+        except Exception as e:  # a missing, cut-off or garbage Arrow file: pyarrow, datasets and OS errors
+            raise SeqrlError(f"{path / 'episodes'} is missing or corrupt (not a readable Arrow dataset: "
+                             f"{type(e).__name__})") from None
         names = FIELDS + tuple(k for k in (*GOAL_FIELDS, "returns_to_go") if k in ds.column_names)
         cols = {k: ds[k] for k in names}
         dtypes = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool,
@@ -198,7 +202,10 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 bad = int(np.argwhere(~np.isfinite(a))[0][0])
                 raise SeqrlError(f"episode {i}: field '{k}' has a NaN or inf value at step {bad}")
-        if np.shape(ep["observations"])[1:] != obs_shape or len(obs_shape) != 1:
+        if np.ndim(ep["observations"]) != 2:
+            raise SeqrlError(f"episode {i}: field 'observations' has shape {np.shape(ep['observations'])}; seqrl "
+                             "takes one flat observation vector per step, [T, obs_dim]")
+        if np.shape(ep["observations"])[1:] != obs_shape:
             raise SeqrlError(f"episode {i}: field 'observations' has shape {np.shape(ep['observations'])}, "
                              f"expected [T, {', '.join(map(str, obs_shape))}]: {obs_why}")
         if np.shape(ep["actions"])[1:] != act_shape:

@@ -97,7 +97,16 @@ def load_d4rl_hdf5(path: str | Path, env_id: Optional[str] = None) -> Episodes:
         missing = [k for k in ("observations", "actions", "rewards", "terminals") if k not in f]
         if missing:
             raise SeqrlError(f"{path}: not a D4RL file, missing field(s) {', '.join(missing)}")
+        fields = ("observations", "actions", "rewards", "terminals") + (("timeouts",) if "timeouts" in f else ())
+        for k in fields:
+            if not isinstance(f[k], h5py.Dataset):
+                raise SeqrlError(f"{path}: field '{k}' is a group, not an array")
+            if f[k].ndim == 0 or f[k].dtype.kind not in "biuf":
+                raise SeqrlError(f"{path}: field '{k}' must be a numeric array with one row per step; "
+                                 f"got shape {f[k].shape}, dtype {f[k].dtype}")
         n = len(f["rewards"])
+        if n == 0:
+            raise SeqrlError(f"{path} holds no transitions")
         for k in ("observations", "actions", "terminals") + (("timeouts",) if "timeouts" in f else ()):
             if len(f[k]) != n:
                 raise SeqrlError(f"{path}: field '{k}' has {len(f[k])} rows but 'rewards' has {n}")
