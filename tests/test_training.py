@@ -137,6 +137,14 @@ def test_optimizer_state_round_trips_through_safetensors_and_json():
             assert torch.equal(back["state"][i][name], value), (i, name)
 
 
+def test_resume_takes_the_same_dataset_by_another_path(synthetic, tmp_path, monkeypatch):
+    synthetic.save(tmp_path / "data")
+    monkeypatch.chdir(tmp_path)
+    fit(cfg(tmp_path / "run", dataset="data", steps=3), TINY_DT)
+    fit(cfg(tmp_path / "run", dataset=str(tmp_path / "data"), resume=True), TINY_DT)  # absolute this time
+    assert [p.name for p in checkpoints(tmp_path / "run")] == ["step-3", "step-6"]
+
+
 def test_refuses_to_overwrite_a_run_and_checks_resume_options(synthetic, tmp_path):
     out = tmp_path / "run"
     fit(cfg(out, steps=3), TINY_DT, synthetic)
