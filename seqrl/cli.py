@@ -9,6 +9,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -49,11 +50,15 @@ def cmd_train(argv: Sequence[str], prog: str) -> int:
     model_cfg = model_config(known.algo, **vars(config_from_args(head.config_cls, ns, exclude=tuple(head.settings))))
     from seqrl.training.trainer import fit
 
+    started = time.perf_counter()
     out = fit(cfg, model_cfg)
     from accelerate import PartialState
 
     if PartialState().is_main_process:
-        print(f"model saved to {out} (config.json + model.safetensors)")
+        losses = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if '"loss"' in line]
+        final = f", final loss {losses[-1]['loss']:.4g}" if losses else ""
+        print(f"trained {cfg.steps} steps in {time.perf_counter() - started:.0f} s{final}; model saved to {out} "
+              "(config.json + model.safetensors)")
     return 0
 
 
@@ -95,7 +100,7 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
     targets = targets or [model.spec.return_max]
     results = evaluate(model, env_id, targets, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed,
                        env_kwargs=env_kwargs, max_episode_steps=cfg.max_episode_steps, video_dir=cfg.video,
-                       policy_options=given_options(option_classes, ns))
+                       policy_options=given_options(option_classes, ns), progress=True)
     print(format_table(results))
     text = json.dumps(results, indent=2)
     for path in outputs:
@@ -128,9 +133,10 @@ def _rollout_setup(cfg: RolloutConfig) -> tuple:
         import torch
 
         torch.set_num_threads(cfg.threads)
-    from seqrl.hub import from_pretrained
+    from seqrl.hub import TRANSFORMERS_OPTIONS, from_pretrained
 
-    model = from_pretrained(cfg.model)
+    model = from_pretrained(cfg.model, revision=cfg.revision, env=cfg.env,
+                            **{k: getattr(cfg, k) for k in TRANSFORMERS_OPTIONS})
     env_id = cfg.env or model.spec.env_id
     if not env_id:
         raise SeqrlError("the model does not record its env; pass --env")
@@ -161,7 +167,7 @@ def cmd_sweep(argv: Sequence[str], prog: str) -> int:
 
     model, env_id, env_kwargs = _rollout_setup(cfg)
     rows = sweep(model, env_id, targets, list(cfg.seeds), cfg.episodes, cfg.num_envs, env_kwargs,
-                 cfg.max_episode_steps, given_options(option_classes, ns))
+                 cfg.max_episode_steps, given_options(option_classes, ns), progress=True)
     if PartialState().is_main_process:
         if not cfg.out and not Path(cfg.model).is_dir():
             raise SeqrlError("--out is required when MODEL is a Hub repo id")
@@ -205,7 +211,7 @@ def cmd_collect(argv: Sequence[str], prog: str) -> int:
 
     path, data = collect(cfg.env, cfg.policy, cfg.episodes, cfg.out or None, cfg.seed, cfg.num_envs,
                          parse_json_object(cfg.env_kwargs, "--env-kwargs"), cfg.target, cfg.max_episode_steps,
-                         cfg.expert_gain)
+                         cfg.expert_gain, progress=True)
     print(f"wrote {path}")
     _print_summary(data.summary())
     return 0
@@ -260,8 +266,22 @@ def cmd_push(argv: Sequence[str], prog: str) -> int:
     return 0
 
 
+def cmd_export(argv: Sequence[str], prog: str) -> int:
+    parser = OneLineParser(prog=prog, description="Write a seqrl model in another library's format.")
+    sub = parser.add_subparsers(dest="format", required=True, parser_class=OneLineParser)
+    hf = sub.add_parser("hf", help="A DT as a transformers DecisionTransformerModel directory.")
+    hf.add_argument("model", help="A saved seqrl DT (continuous actions, no --attention-band).")
+    hf.add_argument("out", help="The new directory to write.")
+    ns = parser.parse_args(argv)
+    from seqrl.hub import export_transformers
+
+    print(f"wrote {export_transformers(ns.model, ns.out)} (transformers DecisionTransformerModel + "
+          "seqrl_normalization.json)")
+    return 0
+
+
 COMMANDS = {"train": cmd_train, "eval": cmd_eval, "sweep": cmd_sweep, "collect": cmd_collect, "data": cmd_data,
-            "diagnose": cmd_diagnose, "push": cmd_push}
+            "diagnose": cmd_diagnose, "push": cmd_push, "export": cmd_export}
 
 
 def denormalize(score: float, spec) -> float:

@@ -69,7 +69,12 @@ class TrainConfig:
     log_every: int = 100
     """Log loss, learning rate and steps/s every N steps."""
     log_with: str = "none"
-    """Experiment tracker: none, wandb (offline unless WANDB_MODE is set) or tensorboard."""
+    """Experiment tracker: none, wandb (offline unless WANDB_MODE is set; its run is kept under OUT/wandb) or
+    tensorboard (OUT/<project>)."""
+    project: str = "seqrl"
+    """Tracker project name."""
+    run_name: Optional[str] = None
+    """Tracker run name (default: the name of OUT)."""
     env: Optional[str] = None
     """Gymnasium env id of the data, if the dataset does not record it."""
     window_anchor: str = "start"
@@ -100,6 +105,20 @@ class RolloutConfig:
     """Override the env's time limit."""
     threads: int = 0
     """torch CPU threads (0: torch's default)."""
+    revision: Optional[str] = None
+    """Hub revision (branch, tag or commit) of a MODEL given as a repo id."""
+    dataset: Optional[str] = None
+    """transformers models: the data it was trained on, for its state mean/std (computed as seqrl training does),
+    env id and return range."""
+    state_mean: Optional[str] = None
+    """transformers models: a file of the state mean (a JSON list, or numbers separated by spaces), instead of
+    --dataset."""
+    state_std: Optional[str] = None
+    """transformers models: a file of the state standard deviation, with --state-mean."""
+    return_scale: Optional[float] = None
+    """transformers models: the return-to-go divisor it was trained with (the HF blog's gym models: 1000)."""
+    context_len: Optional[int] = None
+    """transformers models: K, the timesteps per window it was trained with (the HF blog: 20)."""
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,9 @@ from seqrl.heads import HEADS, algo_of, get_head
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+PICKLED_WEIGHTS = "pytorch_model.bin"
+NORMALIZATION_NAME = "seqrl_normalization.json"  # beside an exported transformers model: what its config lacks
+TRANSFORMERS_OPTIONS = ("dataset", "state_mean", "state_std", "return_scale", "context_len")
 EVALS_DIR = "evals"  # MODEL/evals/NAME.json: one file per `seqrl eval --save-eval NAME`
 SAVE_PREFIX = ".save-"  # save_pretrained's temporary directory inside the model directory
 
@@ -56,10 +59,14 @@ def save_pretrained(model: torch.nn.Module, path: str | os.PathLike, training: O
     return path
 
 
-def resolve_model_dir(path_or_repo_id: str) -> Path:
-    """A local model directory, or a Hub repo id downloaded (config, weights, card only) to the HF cache."""
+def resolve_model_dir(path_or_repo_id: str, revision: Optional[str] = None) -> Path:
+    """A local model directory, or a Hub repo id (at `revision`) downloaded (config, weights, card, saved
+    evaluations and normalization only) to the HF cache."""
     path = Path(path_or_repo_id)
     if path.is_dir():
+        if (path / PICKLED_WEIGHTS).is_file() and not (path / WEIGHTS_NAME).is_file():
+            raise SeqrlError(f"{path} holds {PICKLED_WEIGHTS}, a pickle: seqrl loads safetensors only (re-save it "
+                             "with safe_serialization, the default of transformers' save_pretrained)")
         if not (path / CONFIG_NAME).is_file() or not (path / WEIGHTS_NAME).is_file():
             raise SeqrlError(f"{path} is not a saved seqrl model (needs {CONFIG_NAME} and {WEIGHTS_NAME})")
         return path
@@ -68,18 +75,28 @@ def resolve_model_dir(path_or_repo_id: str) -> Path:
     from huggingface_hub import snapshot_download
 
     try:
-        local = snapshot_download(path_or_repo_id, allow_patterns=[CONFIG_NAME, WEIGHTS_NAME, "README.md",
-                                                                    f"{EVALS_DIR}/*.json"])
+        local = snapshot_download(path_or_repo_id, revision=revision,
+                                  allow_patterns=[CONFIG_NAME, WEIGHTS_NAME, "README.md", NORMALIZATION_NAME,
+                                                  f"{EVALS_DIR}/*.json"])
     except Exception as e:  # offline, missing repo, auth: one line either way
         raise SeqrlError(f"cannot download model {path_or_repo_id!r} from the Hub: {type(e).__name__}: "
                          f"{str(e).splitlines()[0] if str(e) else ''}") from None
     return resolve_model_dir(local)
 
 
-def from_pretrained(path_or_repo_id: str) -> torch.nn.Module:
-    """Load a model saved by `save_pretrained` from a directory or a Hub repo id (eval mode)."""
-    directory = resolve_model_dir(path_or_repo_id)
+def from_pretrained(path_or_repo_id: str, revision: Optional[str] = None, env: Optional[str] = None,
+                    **transformers_options: Any) -> torch.nn.Module:
+    """Load a model from a directory or a Hub repo id (eval mode): one saved by seqrl, or one saved by
+    transformers' DecisionTransformerModel, whose missing statistics come from `transformers_options`
+    (dataset, state_mean, state_std, return_scale, context_len; see `import_transformers`) and `env`."""
+    directory = resolve_model_dir(path_or_repo_id, revision)
     cfg = read_json_object(directory / CONFIG_NAME)
+    if cfg.get("model_type") == TRANSFORMERS_MODEL_TYPE and "algo" not in cfg:
+        return import_transformers(directory, cfg, env=env, **transformers_options)
+    given = [k for k, v in transformers_options.items() if v is not None]
+    if given:
+        raise SeqrlError(f"{', '.join('--' + k.replace('_', '-') for k in given)} apply only to models saved by "
+                         f"transformers; {directory} is a seqrl model")
     if cfg.get("algo") not in HEADS:
         raise SeqrlError(f"{directory / CONFIG_NAME} is not a seqrl model config: algo {cfg.get('algo')!r} is none "
                          f"of {', '.join(HEADS)}")
@@ -97,6 +114,114 @@ def from_pretrained(path_or_repo_id: str) -> torch.nn.Module:
         raise SeqrlError(f"{directory / WEIGHTS_NAME} does not match its config: missing {missing[:3]}, "
                          f"unexpected {unexpected[:3]}")
     return model.eval()
+
+
+# ---------------------------------------------------------------- transformers DecisionTransformerModel
+
+
+TRANSFORMERS_MODEL_TYPE = "decision_transformer"
+
+
+def import_transformers(directory: Path, hf_config: dict[str, Any], dataset: Optional[str] = None,
+                        state_mean: Optional[str] = None, state_std: Optional[str] = None,
+                        return_scale: Optional[float] = None, context_len: Optional[int] = None,
+                        env: Optional[str] = None) -> torch.nn.Module:
+    """A seqrl DT holding the weights of a transformers DecisionTransformerModel directory, acting exactly as
+    it does. What its config lacks comes from the arguments, or from the seqrl_normalization.json that
+    `export_transformers` writes beside it; whatever is still missing is one error naming the options."""
+    from seqrl.data.importers import load_source
+    from seqrl.models.dt import DecisionTransformer
+    from seqrl.models.transformers_dt import dt_config_of, seqrl_state_dict
+
+    saved = read_json_object(directory / NORMALIZATION_NAME) if (directory / NORMALIZATION_NAME).is_file() else {}
+    return_scale = return_scale if return_scale is not None else saved.get("return_scale")
+    context_len = context_len if context_len is not None else saved.get("context_len")
+    missing = [name for name, value in (("--return-scale", return_scale), ("--context-len", context_len))
+               if value is None]
+    if dataset is None and (state_mean is None) != (state_std is None):
+        raise SeqrlError("--state-mean and --state-std go together")
+    if dataset is None and state_mean is None and "state_mean" not in saved:
+        missing.append("--dataset (or --state-mean and --state-std)")
+    if missing:
+        raise SeqrlError(f"{directory} was saved by transformers' DecisionTransformerModel, whose config does not "
+                         f"record what seqrl needs: pass {', '.join(missing)}")
+    obs_dim, act_dim = int(hf_config["state_dim"]), int(hf_config["act_dim"])
+    # transformers' tanh actions go to env.step as they are; a model seqrl exported records its own bounds
+    unit = {"action_low": saved.get("action_low", [-1.0] * act_dim), "action_high": saved.get("action_high",
+                                                                                             [1.0] * act_dim)}
+    if dataset is not None:
+        spec = DataSpec.from_episodes(load_source(dataset, env), dataset)
+        if (spec.obs_dim, spec.act_dim, spec.discrete) != (obs_dim, act_dim, False):
+            raise SeqrlError(f"--dataset {dataset} has {spec.obs_dim} observation and {spec.act_dim} action "
+                             f"dimensions; the transformers model {obs_dim} and {act_dim} (continuous)")
+    else:
+        mean = _vector(state_mean, obs_dim, "--state-mean") if state_mean else saved["state_mean"]
+        std = _vector(state_std, obs_dim, "--state-std") if state_std else saved["state_std"]
+        spec = DataSpec(obs_dim=obs_dim, act_dim=act_dim, discrete=False, state_mean=list(mean),
+                        state_std=list(std), env_id=saved.get("env_id"))
+    spec = dataclasses.replace(spec, **unit, max_ep_len=int(hf_config["max_ep_len"]), env_id=env or spec.env_id)
+    model = DecisionTransformer(dt_config_of(hf_config, int(context_len), float(return_scale)), spec)
+    model.load_state_dict(seqrl_state_dict(load_tensors(directory / WEIGHTS_NAME), model))
+    return model.eval()
+
+
+def _vector(path: str, n: int, option: str) -> list[float]:
+    """n numbers from a JSON list file or a whitespace-separated text file."""
+    import numpy as np
+
+    text = Path(path).read_text() if Path(path).is_file() else None
+    if text is None:
+        raise SeqrlError(f"{option} {path} does not exist")
+    try:
+        values = json.loads(text) if text.lstrip().startswith("[") else [float(x) for x in text.split()]
+    except ValueError as e:
+        raise SeqrlError(f"{option} {path}: not a JSON list or whitespace-separated numbers ({e})") from None
+    values = np.asarray(values, dtype=np.float64).ravel()
+    if len(values) != n or not np.isfinite(values).all():
+        raise SeqrlError(f"{option} {path}: needs {n} finite numbers, got {len(values)}")
+    return values.tolist()
+
+
+def export_transformers(model_dir: str, out: str) -> Path:
+    """Write a seqrl DT as a transformers DecisionTransformerModel directory (config.json, model.safetensors),
+    with seqrl_normalization.json (state mean/std, return scale, context length, env) and a README beside
+    it; the directory appears only once complete."""
+    from seqrl.models.transformers_dt import to_transformers
+
+    model = from_pretrained(model_dir)
+    algo = algo_of(model)
+    if algo != "dt":
+        raise SeqrlError(f"transformers' DecisionTransformerModel is a Decision Transformer; {model_dir} is a {algo} "
+                         "model")
+    hf = to_transformers(model)  # refuses banded and discrete DTs
+    target = Path(out)
+    if target.exists():
+        raise SeqrlError(f"{target} already exists; choose a new directory")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    try:
+        hf.save_pretrained(tmp)
+        spec = model.spec
+        normalization = {"state_mean": spec.state_mean, "state_std": spec.state_std,
+                         "return_scale": model.cfg.return_scale, "context_len": model.cfg.context_len,
+                         "env_id": spec.env_id, "action_low": spec.action_low, "action_high": spec.action_high}
+        (tmp / NORMALIZATION_NAME).write_text(json.dumps(normalization, indent=2))
+        (tmp / "README.md").write_text(transformers_card(normalization))
+        os.replace(tmp, target)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def transformers_card(n: dict[str, Any]) -> str:
+    return "\n".join([
+        "---", "library_name: transformers", "tags: [decision-transformer, reinforcement-learning, seqrl]", "---", "",
+        f"# Decision Transformer for {n['env_id'] or 'an unnamed env'} (exported by seqrl)", "",
+        "Load with `transformers.DecisionTransformerModel.from_pretrained(DIR)`. It takes states normalized "
+        f"with the `state_mean` / `state_std` of `{NORMALIZATION_NAME}`, returns-to-go divided by "
+        f"`return_scale` ({n['return_scale']:g}), actions in [-1, 1] units of the bounds saved there, and a window "
+        f"of `context_len` ({n['context_len']}) steps; its `action_preds` are those unit actions.", "",
+        "`seqrl eval DIR` reads the same file, so the directory also evaluates in seqrl as it is.", ""])
 
 
 # ---------------------------------------------------------------- model card and push

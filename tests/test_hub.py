@@ -68,8 +68,15 @@ def test_push_takes_the_newest_saved_evaluation_unless_named(saved):
 def test_load_from_a_downloaded_snapshot(saved, monkeypatch):
     import huggingface_hub
 
-    monkeypatch.setattr(huggingface_hub, "snapshot_download", lambda repo_id, allow_patterns: str(saved))
-    model = from_pretrained("user/dt-hopper")
+    asked = {}
+
+    def download(repo_id, revision=None, allow_patterns=None):
+        asked.update(repo_id=repo_id, revision=revision, patterns=allow_patterns)
+        return str(saved)
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", download)
+    model = from_pretrained("user/dt-hopper", revision="v1")
+    assert asked["revision"] == "v1" and "model.safetensors" in asked["patterns"]
     assert model.spec.env_id == "Hopper-v5"
 
 

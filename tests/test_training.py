@@ -202,6 +202,16 @@ def test_bf16_mixed_precision_trains(synthetic, tmp_path):
     assert all(torch.isfinite(v).all() and v.dtype == torch.float32 for v in w.values())
 
 
+def test_an_unusable_tracker_is_refused_before_training(synthetic, tmp_path, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(SeqrlError, match="--log-with wandb needs the wandb package"):
+        fit(cfg(tmp_path / "run", log_with="wandb"), TINY_DT, synthetic)
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize("tracker", ["tensorboard", "wandb"])
 def test_trackers_log_offline(synthetic, tmp_path, monkeypatch, tracker):
     monkeypatch.setenv("WANDB_DIR", str(tmp_path))
@@ -212,5 +222,5 @@ def test_trackers_log_offline(synthetic, tmp_path, monkeypatch, tracker):
     if tracker == "tensorboard":
         assert list(out.rglob("events.out.tfevents.*"))
     else:
-        runs = list((tmp_path / "wandb").glob("offline-run-*"))
+        runs = list((out / "wandb").glob("offline-run-*"))
         assert runs and list(runs[0].glob("*.wandb"))

@@ -62,7 +62,7 @@ def _train_dt(data: Episodes, out: Path, steps: int, seed: int, source: str) -> 
 def _sweep(model: Any, env_id: str, env_kwargs: dict, targets: list[float], episodes: int, seed: int,
            lo: float, hi: float) -> dict[str, Any]:
     res = evaluate(model, env_id, targets, episodes=episodes, num_envs=min(MAX_EVAL_ENVS, episodes), seed=seed,
-                   env_kwargs=env_kwargs)
+                   env_kwargs=env_kwargs, progress=True)
     mean = np.array([r["mean_return"] for r in res])
     ideal = np.clip(np.asarray(targets), lo, hi)
     return {"targets": list(map(float, targets)), "achieved_mean": mean.tolist(),
@@ -91,7 +91,7 @@ def diagnose(cfg: DiagnoseConfig) -> dict[str, Any]:
             data = load_source(source)
         else:
             _, data = collect(cfg.env, "random", cfg.collect_episodes, source, seed=cfg.seed, num_envs=16,
-                              env_kwargs=env_kwargs)
+                              env_kwargs=env_kwargs, progress=True)
     oracle = oracle_lo = None
     if hasattr(env.unwrapped, "P"):
         if horizon is None:

@@ -31,7 +31,8 @@ def collection_policy(spec: str, env_id: str, env: Any, seed: int, num_envs: int
 
 def collect(env_id: str, policy_spec: str, episodes: int, out: Optional[str] = None, seed: int = 0, num_envs: int = 8,
             env_kwargs: Optional[dict[str, Any]] = None, target: Optional[float] = None,
-            max_episode_steps: Optional[int] = None, expert_gain: float = 1.0) -> tuple[Path, Episodes]:
+            max_episode_steps: Optional[int] = None, expert_gain: float = 1.0,
+            progress: bool = False) -> tuple[Path, Episodes]:
     """Roll out a behaviour policy and save the episodes as a seqrl dataset."""
     if episodes <= 0:
         raise SeqrlError(f"--episodes must be > 0; got {episodes}")
@@ -42,7 +43,7 @@ def collect(env_id: str, policy_spec: str, episodes: int, out: Optional[str] = N
     env = make_env(env_id, env_kwargs, max_episode_steps)
     policy, cmd_target = collection_policy(policy_spec, env_id, env, seed, num_envs, target, expert_gain)
     res = rollout(policy, env_id, episodes, target=cmd_target, num_envs=num_envs, seed=seed, env_kwargs=env_kwargs,
-                  max_episode_steps=max_episode_steps, record=True)
+                  max_episode_steps=max_episode_steps, record=True, progress="collect" if progress else None)
     md = complete_metadata({"env_id": env_id, "env_kwargs": dict(env_kwargs or {}),
                             "observation_space": space_to_json(observation_space(env)),
                             "action_space": space_to_json(env.action_space),

@@ -55,15 +55,18 @@ def check_env(spec: DataSpec, env_id: str, env_kwargs: Optional[dict[str, Any]],
 
 def evaluate(model: torch.nn.Module, env_id: str, targets: list[float], episodes: int = 10, num_envs: int = 10,
              seed: int = 0, env_kwargs: Optional[dict[str, Any]] = None, max_episode_steps: Optional[int] = None,
-             video_dir: Optional[str] = None, policy_options: Optional[dict[str, Any]] = None) -> list[dict[str, Any]]:
-    """Roll out `episodes` episodes per target; targets are raw returns, decremented by each reward."""
+             video_dir: Optional[str] = None, policy_options: Optional[dict[str, Any]] = None,
+             progress: bool = False) -> list[dict[str, Any]]:
+    """Roll out `episodes` episodes per target; targets are raw returns, decremented by each reward.
+    progress: report episodes done on stderr."""
     spec = model.spec
     check_env(spec, env_id, env_kwargs, max_episode_steps)
     results = []
     for target in targets:
         policy = make_policy(model, max(1, min(num_envs, episodes)), **(policy_options or {}))
         res = rollout(policy, env_id, episodes, target=target, num_envs=num_envs, seed=seed, env_kwargs=env_kwargs,
-                      max_episode_steps=max_episode_steps, render=video_dir is not None)
+                      max_episode_steps=max_episode_steps, render=video_dir is not None,
+                      progress=f"eval target {target:g}" if progress else None)
         mean = float(np.mean(res.returns))
         results.append({
             "target_return": float(target), "returns": [float(r) for r in res.returns], "lengths": res.lengths,

@@ -16,6 +16,7 @@ from typing import Any, Optional
 import numpy as np
 
 from seqrl.envs import make_env, split_observation
+from seqrl.evaluation.progress import Progress
 from seqrl.policies.base import Policy
 
 RECORDED = ("observations", "actions", "rewards", "terminations", "truncations", "achieved_goal", "desired_goal")
@@ -104,8 +105,9 @@ class EnvSlots:
 
 def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num_envs: int = 8, seed: int = 0,
             env_kwargs: Optional[dict[str, Any]] = None, max_episode_steps: Optional[int] = None,
-            record: bool = False, render: bool = False) -> RolloutResult:
-    """Run `episodes` episodes commanded with `target`; returns per-episode returns (episode order)."""
+            record: bool = False, render: bool = False, progress: Optional[str] = None) -> RolloutResult:
+    """Run `episodes` episodes commanded with `target`; returns per-episode returns (episode order).
+    progress: a label to report episodes done on stderr under (None: silent)."""
     t_start = time.perf_counter()
     num_envs = max(1, min(num_envs, episodes))
     envs = EnvSlots(env_id, num_envs, episodes, seed, env_kwargs, max_episode_steps, render)
@@ -114,6 +116,7 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
     lengths = np.zeros(episodes, dtype=np.int64)
     success: Optional[np.ndarray] = None
     last_reward = np.zeros(num_envs)
+    shown = Progress(episodes, progress or "", enabled=progress is not None)
 
     def begin(slots: list[int]) -> None:
         started = envs.start(slots)
@@ -140,8 +143,10 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
             last_reward[slot] = reward
             if terminated or truncated:
                 finished.append(int(slot))
+        shown.step(len(slots), len(finished))
         if finished:
             begin(finished)
+    shown.close()
     envs.close()
     return RolloutResult(returns=returns.tolist(), lengths=lengths.tolist(),
                          episodes=None if recorder is None else recorder.episodes(), frames=envs.frames,

@@ -22,7 +22,7 @@ SWEEP_SEED_STRIDE = 1_000_003  # sweep seed s resets episode i with s * stride +
 
 def sweep(model: torch.nn.Module, env_id: str, targets: list[float], seeds: list[int], episodes: int = 10,
           num_envs: int = 10, env_kwargs: Optional[dict[str, Any]] = None, max_episode_steps: Optional[int] = None,
-          policy_options: Optional[dict[str, Any]] = None) -> list[dict[str, Any]]:
+          policy_options: Optional[dict[str, Any]] = None, progress: bool = False) -> list[dict[str, Any]]:
     """One row per (target, seed), sorted by target then seed; identical on every process."""
     from accelerate import PartialState
     from accelerate.utils import gather_object
@@ -34,7 +34,7 @@ def sweep(model: torch.nn.Module, env_id: str, targets: list[float], seeds: list
         for target, seed in mine:
             (res,) = evaluate(model, env_id, [target], episodes=episodes, num_envs=num_envs,
                               seed=seed * SWEEP_SEED_STRIDE, env_kwargs=env_kwargs, max_episode_steps=max_episode_steps,
-                              policy_options=policy_options)
+                              policy_options=policy_options, progress=progress)
             rows.append({"target": float(target), "seed": int(seed), "mean": res["mean_return"],
                          "std": res["std_return"], "normalized_score": res["normalized_score"],
                          "episodes": episodes, "returns": res["returns"]})

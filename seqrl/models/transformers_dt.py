@@ -1,4 +1,4 @@
-"""seqrl's Decision Transformer as transformers' `DecisionTransformerModel`: the same architecture.
+"""seqrl's Decision Transformer and transformers' `DecisionTransformerModel`: the same architecture, both ways.
 
 The GPT-2 blocks map one to one (gpt.* -> encoder.*), as do the five embeddings and the action head
 (predict_action -> predict_action.0). transformers' state and return heads are never used for actions;
@@ -15,6 +15,7 @@ import torch
 
 from seqrl.errors import SeqrlError
 from seqrl.models.dt import DecisionTransformer
+from seqrl.models.dt_config import DTConfig
 
 EMBEDDINGS = ("embed_timestep", "embed_return", "embed_state", "embed_action", "embed_ln")
 HF_POSITIONS = 1024  # transformers' default n_positions; only row 0 is ever read
@@ -64,6 +65,45 @@ def transformers_state_dict(model: DecisionTransformer, reference: dict[str, tor
         if out[name].shape != value.shape:
             raise SeqrlError(f"{key}: seqrl {tuple(value.shape)} vs transformers {tuple(out[name].shape)}")
         out[name] = value.detach().clone()
+    return out
+
+
+# transformers DecisionTransformerConfig settings seqrl's DT does not express, with the value it has
+FIXED_SETTINGS = {"action_tanh": True, "layer_norm_epsilon": 1e-5, "scale_attn_weights": True,
+                  "scale_attn_by_inverse_layer_idx": False, "reorder_and_upcast_attn": False}
+
+
+def dt_config_of(hf_config: dict[str, Any], context_len: int, return_scale: float) -> DTConfig:
+    """The seqrl DTConfig of a transformers DecisionTransformerConfig (as a dict); settings seqrl cannot
+    reproduce exactly are refused by name."""
+    for key, value in FIXED_SETTINGS.items():
+        if hf_config.get(key, value) != value:
+            raise SeqrlError(f"transformers config sets {key}={hf_config[key]!r}; seqrl's DT has {key}={value!r} "
+                             "and cannot reproduce this model exactly")
+    hidden = int(hf_config["hidden_size"])
+    if hf_config.get("n_inner") not in (None, 4 * hidden):
+        raise SeqrlError(f"transformers config sets n_inner={hf_config['n_inner']}; seqrl's DT has 4 x hidden_size "
+                         f"= {4 * hidden}")
+    return DTConfig(embed_dim=hidden, n_layer=int(hf_config["n_layer"]), n_head=int(hf_config["n_head"]),
+                    dropout=float(hf_config.get("resid_pdrop", 0.1)), context_len=context_len,
+                    return_scale=return_scale, activation=hf_config.get("activation_function", "relu"))
+
+
+def seqrl_state_dict(hf_state: dict[str, torch.Tensor], model: DecisionTransformer) -> dict[str, torch.Tensor]:
+    """transformers' weights under seqrl's names, for `model` (built from dt_config_of); the unused state and
+    return heads are dropped and the position table cut to the rows seqrl keeps."""
+    out = {}
+    for key, reference in model.state_dict().items():
+        head, _, rest = key.partition(".")
+        name = f"encoder.{rest}" if head == "gpt" else f"predict_action.0.{rest}" if head == "predict_action" else key
+        if name not in hf_state:
+            raise SeqrlError(f"the transformers checkpoint has no {name} (seqrl's {key})")
+        value = hf_state[name]
+        if name == "encoder.wpe.weight":
+            value = value[: len(reference)]
+        if value.shape != reference.shape:
+            raise SeqrlError(f"{name}: transformers {tuple(value.shape)} vs seqrl {tuple(reference.shape)}")
+        out[key] = value
     return out
 
 

@@ -34,7 +34,7 @@ TMP_PREFIX, OLD_PREFIX = ".tmp-step-", ".old-step-"
 FINGERPRINT_BYTES = 1 << 20  # a local dataset's fingerprint hashes its files' sizes and first MiB
 # options a resumed run may change (--steps only with a constant schedule: cosine decays toward --steps)
 RESUME_MAY_DIFFER = {"out", "steps", "resume", "eval_every", "eval_episodes", "eval_target", "log_every", "log_with",
-                     "checkpoint_every", "keep_checkpoints", "threads"}
+                     "checkpoint_every", "keep_checkpoints", "threads", "project", "run_name"}
 
 
 def checkpoints(out: Path) -> list[Path]:

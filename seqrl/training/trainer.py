@@ -8,6 +8,7 @@ evaluate and checkpoint.
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import math
 import os
@@ -35,6 +36,8 @@ from seqrl.training.checkpoints import CHECKPOINT_DIR, checkpoints, clean_leftov
 from seqrl.training.optim import lr_factor, param_groups
 
 METRICS_FILE = "metrics.jsonl"
+TRACKERS = ("none", "wandb", "tensorboard")
+TRACKER_PACKAGES = {"wandb": "wandb", "tensorboard": "tensorboard"}
 SAMPLER_SEED_STRIDE = 7919  # sampler seed = seed * stride + process index: one stream per (seed, process)
 PERIODIC_EVAL_SEED = 10_000  # periodic evaluations reset episode i with this + i, apart from `seqrl eval`'s seeds
 
@@ -67,7 +70,10 @@ def check_train_config(cfg: TrainConfig) -> None:
         raise SeqrlError(f"--top-percent must be in (0, 100]; got {cfg.top_percent}")
     check_choice(cfg.schedule, ("constant", "cosine"), "--schedule")
     check_choice(cfg.mixed_precision, ("no", "bf16", "fp16"), "--mixed-precision")
-    check_choice(cfg.log_with, ("none", "wandb", "tensorboard"), "--log-with")
+    check_choice(cfg.log_with, TRACKERS, "--log-with")
+    if cfg.log_with != "none" and importlib.util.find_spec(TRACKER_PACKAGES[cfg.log_with]) is None:
+        raise SeqrlError(f"--log-with {cfg.log_with} needs the {TRACKER_PACKAGES[cfg.log_with]} package: "
+                         f"pip install {TRACKER_PACKAGES[cfg.log_with]}")
     check_choice(cfg.window_anchor, ("end", "start"), "--window-anchor")
     if not 0 <= cfg.betas[0] < 1 or not 0 <= cfg.betas[1] < 1:
         raise SeqrlError(f"--betas must lie in [0, 1); got {cfg.betas}")
@@ -185,8 +191,11 @@ def setup(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> 
         print(f"warning: --warmup-steps {cfg.warmup_steps} exceeds --steps {cfg.steps}: the learning rate never "
               f"reaches --lr (it ends at {cfg.steps / cfg.warmup_steps:.2%} of it)", file=sys.stderr)
     if run.tracking:
-        accelerator.init_trackers(out.name, config={k: str(v) if isinstance(v, (list, tuple, dict)) else v
-                                                   for k, v in run.training_dict.items()})
+        if cfg.log_with == "wandb":
+            (out / "wandb").mkdir(parents=True, exist_ok=True)  # wandb's run directory, under OUT
+        accelerator.init_trackers(cfg.project, config={k: str(v) if isinstance(v, (list, tuple, dict)) else v
+                                                       for k, v in run.training_dict.items()},
+                                  init_kwargs={"wandb": {"dir": str(out), "name": cfg.run_name or out.name}})
     return run, start
 
 
@@ -246,7 +255,7 @@ def evaluate_during_training(model: torch.nn.Module, cfg: TrainConfig, spec: Dat
     was_training = model.training
     target = cfg.eval_target if cfg.eval_target is not None else spec.return_max
     (res,) = evaluate(model, spec.env_id, [target], episodes=cfg.eval_episodes, num_envs=cfg.eval_episodes,
-                      seed=PERIODIC_EVAL_SEED, env_kwargs=spec.env_kwargs)
+                      seed=PERIODIC_EVAL_SEED, env_kwargs=spec.env_kwargs, progress=True)
     model.train(was_training)
     out = {"eval/mean_return": res["mean_return"], "eval/std_return": res["std_return"]}
     if res["normalized_score"] is not None:
