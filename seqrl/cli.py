@@ -9,6 +9,7 @@ import argparse
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Optional, Sequence
@@ -25,6 +26,7 @@ from seqrl.config import (
     TrainConfig,
     add_dataclass_args,
     config_from_args,
+    finite_float,
     given_options,
     parse_json_object,
 )
@@ -247,23 +249,65 @@ def cmd_data(argv: Sequence[str], prog: str) -> int:
 
 
 def cmd_push(argv: Sequence[str], prog: str) -> int:
-    parser = OneLineParser(prog=prog, description="Upload a saved model with a generated model card to the Hub.")
+    parser = OneLineParser(prog=prog, description="Upload a saved model with a generated model card to the Hub "
+                                                  "(evaluating it first and recording a replay when asked).")
     parser.add_argument("model", help="A saved model directory.")
     parser.add_argument("--repo-id", required=True, help="user/name on the Hugging Face Hub.")
     parser.add_argument("--private", action="store_true", help="Create the repo as private.")
     parser.add_argument("--eval", default=None, dest="eval_name",
                         help="The saved evaluation (MODEL/evals/NAME.json) the card reports (default: the newest).")
+    parser.add_argument("--target", type=finite_float, action="append", default=[],
+                        help="Evaluate at this target first (repeatable); the results are saved as "
+                             f"MODEL/evals/{PUSH_EVAL}.json and shown on the card.")
+    parser.add_argument("--episodes", type=int, default=10, help="Episodes per target when evaluating (default: 10).")
+    parser.add_argument("--num-envs", type=int, default=10, help="Envs stepped together when evaluating.")
+    parser.add_argument("--video", action="store_true",
+                        help="Record the best target's first episode as replay.mp4 (needs --target and a renderer).")
     parser.add_argument("--dry-run", default=None, metavar="DIR",
                         help="Write exactly the files that would be uploaded into the new directory DIR; no network.")
     ns = parser.parse_args(argv)
+    if ns.video and not ns.target:
+        raise SeqrlError("--video records an evaluation: give --target R")
+    if ns.dry_run and Path(ns.dry_run).exists():
+        raise SeqrlError(f"--dry-run {ns.dry_run} already exists; choose a new directory")
+    check_rollout_counts(ns.episodes, ns.num_envs, [0], 0, None)
     from seqrl.hub import push_to_hub
 
-    files = push_to_hub(ns.model, ns.repo_id, ns.private, eval_name=ns.eval_name, dry_run=ns.dry_run)
+    eval_name, video = ns.eval_name, None
+    with tempfile.TemporaryDirectory() as tmp:
+        if ns.target:
+            eval_name, video = evaluate_for_push(ns, Path(tmp))
+        files = push_to_hub(ns.model, ns.repo_id, ns.private, eval_name=eval_name, dry_run=ns.dry_run, video=video)
     if ns.dry_run:
         print(f"wrote {', '.join(files)} to {ns.dry_run} (dry run: nothing uploaded)")
     else:
         print(f"pushed {', '.join(files)} to https://huggingface.co/{ns.repo_id}")
     return 0
+
+
+PUSH_EVAL = "push"
+
+
+def evaluate_for_push(ns: argparse.Namespace, tmp: Path) -> tuple[str, Optional[Path]]:
+    """Evaluate a local model at --target, save it as MODEL/evals/push.json; -> (its name, the replay or None)."""
+    from seqrl.evaluation.evaluate import evaluate
+    from seqrl.hub import EVALS_DIR, from_pretrained
+
+    if not Path(ns.model).is_dir():
+        raise SeqrlError("--target evaluates a local model directory; MODEL is a Hub repo id")
+    if ns.video:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+    model = from_pretrained(ns.model)
+    if not model.spec.env_id:
+        raise SeqrlError("the model does not record its env, so it cannot be evaluated for the card")
+    results = evaluate(model, model.spec.env_id, list(ns.target), episodes=ns.episodes, num_envs=ns.num_envs,
+                       env_kwargs=model.spec.env_kwargs, video_dir=str(tmp) if ns.video else None, progress=True)
+    path = Path(ns.model) / EVALS_DIR / f"{PUSH_EVAL}.json"
+    path.parent.mkdir(exist_ok=True)
+    write_atomic(path, json.dumps(results, indent=2))
+    best = max(results, key=lambda r: r["mean_return"])
+    replay = tmp / f"target-{best['target_return']:g}.mp4"
+    return PUSH_EVAL, replay if replay.is_file() else None
 
 
 def cmd_export(argv: Sequence[str], prog: str) -> int:

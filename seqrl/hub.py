@@ -29,7 +29,8 @@ WEIGHTS_NAME = "model.safetensors"
 PICKLED_WEIGHTS = "pytorch_model.bin"
 NORMALIZATION_NAME = "seqrl_normalization.json"  # beside an exported transformers model: what its config lacks
 TRANSFORMERS_OPTIONS = ("dataset", "state_mean", "state_std", "return_scale", "context_len")
-EVALS_DIR = "evals"  # MODEL/evals/NAME.json: one file per `seqrl eval --save-eval NAME`
+EVALS_DIR = "evals"
+REPLAY_NAME = "replay.mp4"  # MODEL/evals/NAME.json: one file per `seqrl eval --save-eval NAME`
 SAVE_PREFIX = ".save-"  # save_pretrained's temporary directory inside the model directory
 
 
@@ -227,45 +228,71 @@ def transformers_card(n: dict[str, Any]) -> str:
 # ---------------------------------------------------------------- model card and push
 
 
-def model_card_text(config: dict[str, Any], eval_results: Optional[list[dict[str, Any]]], repo_id: str) -> str:
-    """README.md with YAML metadata (library, tags, env, dataset, model-index from eval results)."""
-    import yaml
+def is_hub_dataset_id(source: str) -> bool:
+    """A Hub dataset id (user/name or user/name:config), not a local path or a Minari id."""
+    name = source.split(":")[0]
+    return (name.count("/") == 1 and not Path(name).exists() and not name.startswith((".", "/"))
+            and not name.endswith((".hdf5", ".h5", ".parquet")))
+
+
+def model_card_text(config: dict[str, Any], eval_results: Optional[list[dict[str, Any]]], repo_id: str,
+                    eval_name: Optional[str] = None) -> str:
+    """README.md: YAML metadata from huggingface_hub's ModelCardData (library, tags, license, a Hub dataset,
+    model-index from the evaluation) and a body with the evaluation, the data, the training options and
+    usage. No local path appears in it."""
+    from huggingface_hub import EvalResult, ModelCard, ModelCardData
 
     data = config.get("data", {})
     env_id = data.get("env_id") or "unknown"
     algo = config.get("algo", "dt")
-    tags = ["reinforcement-learning", "offline-reinforcement-learning", *get_head(algo).tags, env_id, "seqrl"]
-    meta: dict[str, Any] = {"library_name": "seqrl", "tags": tags}
-    if data.get("dataset"):
-        meta["datasets"] = [data["dataset"]] if "/" in data["dataset"] and not data["dataset"].startswith(
-            (".", "/")) and not data["dataset"].endswith((".hdf5", ".parquet")) else []
-        if not meta["datasets"]:
-            del meta["datasets"]
-    if eval_results:
-        best = max(eval_results, key=lambda r: r["mean_return"])
-        metrics = [{"type": "mean_reward", "name": "mean_reward",
-                    "value": f"{best['mean_return']:.2f} +/- {best['std_return']:.2f}"}]
+    source = str(data.get("dataset", ""))
+    datasets = [source.split(":")[0]] if source and is_hub_dataset_id(source) else None
+    results = []
+    best = max(eval_results, key=lambda r: r["mean_return"]) if eval_results else None
+    if best is not None:
+        args = {"target_return": best["target_return"], "episodes": best["episodes"],
+                "max_episode_steps": best.get("max_episode_steps"), "seed": best.get("seed")}
+        common = dict(task_type="reinforcement-learning", dataset_type=env_id, dataset_name=env_id, metric_args=args)
+        results.append(EvalResult(metric_type="mean_reward", metric_name="mean_reward",
+                                  metric_value=f"{best['mean_return']:.2f} +/- {best['std_return']:.2f}", **common))
         if best.get("normalized_score") is not None:
-            metrics.append({"type": "normalized_score", "name": "normalized_score",
-                            "value": round(best["normalized_score"], 2)})
-        meta["model-index"] = [{"name": f"{algo}-{env_id}", "results": [{
-            "task": {"type": "reinforcement-learning", "name": "reinforcement-learning"},
-            "dataset": {"type": env_id, "name": env_id}, "metrics": metrics}]}]
-    lines = ["---", yaml.safe_dump(meta, sort_keys=False).strip(), "---", "",
-             f"# {algo.upper()} on {env_id}", "",
-             f"A seqrl `{algo}` model trained offline on `{data.get('dataset', '?')}` "
-             f"(data returns {data.get('return_min', 0):.1f} / {data.get('return_mean', 0):.1f} / "
-             f"{data.get('return_max', 0):.1f} min/mean/max).", "",
-             "```python", "from seqrl.hub import from_pretrained", f'model = from_pretrained("{repo_id}")', "```", "",
-             f"Evaluate: `seqrl eval {repo_id} --env {env_id} --target R`.", ""]
+            results.append(EvalResult(metric_type="normalized_score", metric_name="normalized_score",
+                                      metric_value=round(best["normalized_score"], 2), **common))
+    card_data = ModelCardData(library_name="seqrl", license="apache-2.0", datasets=datasets,
+                              tags=["reinforcement-learning", "offline-reinforcement-learning", *get_head(algo).tags,
+                                    env_id, "seqrl"],
+                              model_name=f"{algo}-{env_id}" if results else None, eval_results=results or None)
+    shown = "a Hub dataset" if datasets else "a local dataset"
+    lines = [f"# {algo.upper()} on {env_id}", "",
+             f"A seqrl `{algo}` model trained offline on {f'`{datasets[0]}`' if datasets else shown}: "
+             f"{data.get('return_min', 0):.1f} / {data.get('return_mean', 0):.1f} / {data.get('return_max', 0):.1f} "
+             f"min / mean / max episode return.", "",
+             "## Usage", "", "```bash", "pip install seqrl", f"seqrl eval {repo_id} --target R --episodes 10", "```",
+             "",
+             "```python", "from seqrl.hub import from_pretrained", "from seqrl.evaluation.evaluate import evaluate", "",
+             f'model = from_pretrained("{repo_id}")',
+             f'results = evaluate(model, "{env_id}", targets=[{data.get("return_max", 0):.0f}], episodes=10)', "```",
+             ""]
     if eval_results:
-        lines += ["| target | mean return | std | normalized | episodes |", "|---|---|---|---|---|"]
+        limit = best.get("max_episode_steps")
+        lines += [f"## Evaluation{f' `{eval_name}`' if eval_name else ''}", "",
+                  f"{best['episodes']} episodes per target (episode i reset with seed {best.get('seed', 0)} + i"
+                  f"{f', at most {limit} steps' if limit else ''}), the target decremented by every reward:", "",
+                  "| target | mean return | std | normalized | episodes |", "|---|---|---|---|---|"]
         for r in eval_results:
             ns = "" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
             lines.append(f"| {r['target_return']:g} | {r['mean_return']:.1f} | {r['std_return']:.1f} | {ns} | "
                          f"{r['episodes']} |")
         lines.append("")
-    return "\n".join(lines)
+    training = {k: v for k, v in config.get("training", {}).items() if k not in ("dataset", "out", "resume")}
+    model_opts = config.get("model", {})
+    lines += ["## Data", "",
+              f"{data.get('obs_dim')} observation and {data.get('act_dim')} action dimensions"
+              f"{' (discrete)' if data.get('discrete') else ''}; the model normalizes states with the data's mean "
+              f"and standard deviation (in its config.json), {data.get('longest_episode')} steps in the longest "
+              "episode.", "", "## Training", "",
+              "| option | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in {**model_opts, **training}.items()], ""]
+    return str(ModelCard(f"---\n{card_data.to_yaml()}\n---\n\n" + "\n".join(lines)))
 
 
 def eval_run(directory: Path, name: Optional[str] = None) -> Optional[Path]:
@@ -280,23 +307,29 @@ def eval_run(directory: Path, name: Optional[str] = None) -> Optional[Path]:
 
 
 def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = None,
-                eval_name: Optional[str] = None, dry_run: Optional[str] = None) -> list[str]:
-    """Upload config, weights, one saved evaluation (`eval_name`, default: the newest) and a generated card
-    as one commit; returns the files sent. dry_run: write exactly those files into that new directory
-    instead (no network)."""
+                eval_name: Optional[str] = None, dry_run: Optional[str] = None,
+                video: Optional[Path] = None) -> list[str]:
+    """Upload config, weights, one saved evaluation (`eval_name`, default: the newest), a replay video (if
+    given) and a generated card as one commit; returns the files sent. dry_run: write exactly those files
+    into that new directory instead (no network)."""
     from huggingface_hub import CommitOperationAdd, HfApi
 
     directory = resolve_model_dir(model_dir)
     config = read_json_object(directory / CONFIG_NAME)
     results_path = eval_run(directory, eval_name)
     results = read_json(results_path) if results_path is not None else None
-    card = model_card_text(config, results, repo_id).encode()
+    if results is not None and not (isinstance(results, list) and all(isinstance(r, dict) and "mean_return" in r
+                                                                       for r in results)):
+        raise SeqrlError(f"{results_path} is not a list of `seqrl eval` results")
+    card = model_card_text(config, results, repo_id, results_path.stem if results_path else None).encode()
     ops = [CommitOperationAdd(path_in_repo=CONFIG_NAME, path_or_fileobj=str(directory / CONFIG_NAME)),
            CommitOperationAdd(path_in_repo=WEIGHTS_NAME, path_or_fileobj=str(directory / WEIGHTS_NAME)),
            CommitOperationAdd(path_in_repo="README.md", path_or_fileobj=card)]
     if results_path is not None:
         ops.append(CommitOperationAdd(path_in_repo=f"{EVALS_DIR}/{results_path.name}",
                                       path_or_fileobj=str(results_path)))
+    if video is not None:
+        ops.append(CommitOperationAdd(path_in_repo=REPLAY_NAME, path_or_fileobj=str(video)))
     if dry_run is not None:
         write_dry_run(Path(dry_run), ops)
         return [op.path_in_repo for op in ops]

@@ -242,3 +242,29 @@ def test_file_system_errors_are_one_line(trained, tmp_path):
     r = seqrl("eval", trained, "--target", "-5", "--episodes", "1", "--json", tmp_path / "adir")
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert "adir: it is a directory" in r.stderr and list((tmp_path / "adir").iterdir()) == []
+
+
+@pytest.mark.slow
+def test_push_dry_run_evaluates_records_and_writes_the_upload(trained, tmp_path):
+    """`seqrl push --dry-run` writes exactly the upload: config, weights, card, the evaluation it ran, a replay."""
+    import shutil
+
+    from huggingface_hub import ModelCard
+
+    model = tmp_path / "m"
+    shutil.copytree(trained, model)
+    r = seqrl("push", model, "--repo-id", "user/dt-reacher", "--target", "-5", "--target", "-20", "--episodes", "2",
+              "--video", "--dry-run", tmp_path / "up")
+    assert r.returncode == 0, r.stderr
+    files = sorted(str(p.relative_to(tmp_path / "up")) for p in (tmp_path / "up").rglob("*") if p.is_file())
+    assert files == ["README.md", "config.json", "evals/push.json", "model.safetensors", "replay.mp4"]
+    assert (tmp_path / "up" / "replay.mp4").stat().st_size > 1000
+    card = ModelCard.load(tmp_path / "up" / "README.md")
+    meta = card.data.to_dict()
+    assert meta["library_name"] == "seqrl" and meta["license"] == "apache-2.0" and "datasets" not in meta
+    result = meta["model-index"][0]["results"][0]
+    assert result["dataset"]["name"] == "Reacher-v5" and result["metrics"][0]["type"] == "mean_reward"
+    assert result["metrics"][0]["args"]["episodes"] == 2 and result["metrics"][0]["args"]["max_episode_steps"] == 50
+    assert str(tmp_path) not in card.text and "seqrl eval user/dt-reacher" in card.text
+    assert json.loads((model / "evals" / "push.json").read_text()) == json.loads(
+        (tmp_path / "up" / "evals" / "push.json").read_text())

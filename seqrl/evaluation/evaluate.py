@@ -10,7 +10,7 @@ import torch
 
 from seqrl.data.scores import normalized_score
 from seqrl.data.spec import DataSpec
-from seqrl.envs import make_env, observation_space
+from seqrl.envs import env_max_steps, make_env, observation_space
 from seqrl.errors import SeqrlError
 from seqrl.evaluation.rollout import rollout
 from seqrl.heads import make_policy
@@ -41,16 +41,19 @@ def env_mismatches(spec: DataSpec, env: Any) -> list[str]:
 
 
 def check_env(spec: DataSpec, env_id: str, env_kwargs: Optional[dict[str, Any]],
-              max_episode_steps: Optional[int]) -> None:
-    """A one-line error before the first step when `env_id` is not an env the model can act in."""
+              max_episode_steps: Optional[int]) -> Optional[int]:
+    """A one-line error before the first step when `env_id` is not an env the model can act in.
+    -> the env's step limit (None: none)."""
     env = make_env(env_id, env_kwargs, max_episode_steps)
     try:
         found = env_mismatches(spec, env)
+        limit = env_max_steps(env)
     finally:
         env.close()
     if found:
         trained = f" (trained on {spec.env_id})" if spec.env_id else ""
         raise SeqrlError(f"{env_id} does not fit this model{trained}: " + "; ".join(found))
+    return limit
 
 
 def evaluate(model: torch.nn.Module, env_id: str, targets: list[float], episodes: int = 10, num_envs: int = 10,
@@ -60,7 +63,7 @@ def evaluate(model: torch.nn.Module, env_id: str, targets: list[float], episodes
     """Roll out `episodes` episodes per target; targets are raw returns, decremented by each reward.
     progress: report episodes done on stderr."""
     spec = model.spec
-    check_env(spec, env_id, env_kwargs, max_episode_steps)
+    limit = check_env(spec, env_id, env_kwargs, max_episode_steps)
     results = []
     for target in targets:
         policy = make_policy(model, max(1, min(num_envs, episodes)), **(policy_options or {}))
@@ -72,7 +75,7 @@ def evaluate(model: torch.nn.Module, env_id: str, targets: list[float], episodes
             "target_return": float(target), "returns": [float(r) for r in res.returns], "lengths": res.lengths,
             "mean_return": mean, "std_return": float(np.std(res.returns)),
             "normalized_score": normalized_score(mean, spec.ref_min_return, spec.ref_max_return),
-            "episodes": episodes, "env_id": env_id, "seed": seed,
+            "episodes": episodes, "env_id": env_id, "seed": seed, "max_episode_steps": limit,
             "env_steps_per_s": float(sum(res.lengths) / res.total_seconds),
             "success_rate": None if res.successes is None else float(np.mean(res.successes)),
         })
