@@ -229,7 +229,31 @@ def cmd_data(argv: Sequence[str], prog: str) -> int:
     merge = sub.add_parser("merge", help="Concatenate datasets of one env into a new seqrl dataset.")
     merge.add_argument("srcs", nargs="+", help="Dataset sources.")
     merge.add_argument("--out", required=True, help="Output dataset directory.")
+    push = sub.add_parser("push", help="Upload a dataset to the Hub (Parquet in seqrl's schema, with a card).")
+    push.add_argument("src", help="Any dataset source seqrl train accepts.")
+    push.add_argument("--repo-id", required=True, help="user/name of the Hub dataset repo.")
+    push.add_argument("--private", action="store_true", help="Create the repo as private.")
+    push.add_argument("--dry-run", default=None, metavar="DIR",
+                      help="Write exactly the files that would be uploaded into the new directory DIR; no network.")
+    export = sub.add_parser("export", help="Write a dataset in another library's format.")
+    export.add_argument("src", help="Any dataset source seqrl train accepts.")
+    export.add_argument("--format", required=True, choices=["minari"], help="The target format.")
+    export.add_argument("--dataset-id", required=True, help="The new dataset's id, e.g. seqrl/reacher/expert-v0.")
     ns = parser.parse_args(argv)
+    if ns.action == "push":
+        from seqrl.hub import push_dataset
+
+        files = push_dataset(ns.src, ns.repo_id, ns.private, ns.dry_run)
+        where = ns.dry_run if ns.dry_run else f"https://huggingface.co/datasets/{ns.repo_id}"
+        print(f"wrote {', '.join(files)} to {where}" + (" (dry run: nothing uploaded)" if ns.dry_run else ""))
+        return 0
+    if ns.action == "export":
+        from seqrl.data.importers import load_source
+        from seqrl.data.sharing import export_minari
+
+        ds = export_minari(load_source(ns.src), ns.dataset_id)
+        print(f"wrote Minari dataset {ns.dataset_id} ({ds.total_episodes} episodes, {ds.total_steps} steps)")
+        return 0
     from seqrl.data.importers import load_source
 
     if ns.action == "merge":

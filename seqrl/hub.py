@@ -360,3 +360,27 @@ def write_dry_run(directory: Path, ops: list[Any]) -> None:
         os.replace(tmp, directory)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def push_dataset(source: str, repo_id: str, private: bool = False, dry_run: Optional[str] = None,
+                 api: Any = None) -> list[str]:
+    """Upload a dataset (any source seqrl reads) as a Hub dataset repo in seqrl's layout, with a card;
+    dry_run: write those files into that new directory instead. -> the files."""
+    from huggingface_hub import CommitOperationAdd, HfApi
+
+    from seqrl.data.importers import load_source
+    from seqrl.data.sharing import hub_layout_files
+
+    files = hub_layout_files(load_source(source), repo_id)
+    ops = [CommitOperationAdd(path_in_repo=k, path_or_fileobj=v) for k, v in files.items()]
+    if dry_run is not None:
+        write_dry_run(Path(dry_run), ops)
+        return list(files)
+    api = api or HfApi()
+    try:
+        api.create_repo(repo_id, repo_type="dataset", exist_ok=True, private=private)
+        api.create_commit(repo_id, repo_type="dataset", operations=ops, commit_message="Upload seqrl dataset")
+    except Exception as e:  # network or auth failures
+        reason = str(e).splitlines()[0] if str(e) else ""
+        raise SeqrlError(f"push to dataset {repo_id!r} failed: {type(e).__name__}: {reason}") from None
+    return list(files)

@@ -7,7 +7,8 @@ One row per episode:
     terminations  [T] bool  (the MDP ended: no bootstrapping past it)
     truncations   [T] bool  (a time limit cut the episode)
 optionally `returns_to_go` [T] float32 (relabelled targets, e.g. by ESPER; default: computed from
-rewards), and, for goal-conditioned envs (dict observations as gymnasium-robotics uses them):
+rewards), `final_observation` [obs_dim] float32 (the observation the last action led to, which Minari keeps
+as the T+1-th), and, for goal-conditioned envs (dict observations as gymnasium-robotics uses them):
     achieved_goal [T, goal_dim] float32, desired_goal [T, goal_dim] float32
 plus `metadata.json`: env id and kwargs, observation/action spaces, reference returns, source.
 """
@@ -29,6 +30,7 @@ from seqrl.files import read_json_object
 
 FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
 GOAL_FIELDS = ("achieved_goal", "desired_goal")  # optional, both or neither
+FINAL_OBSERVATION = "final_observation"  # optional, in every episode or none: [obs_dim] after the last step
 METADATA_FILE = "metadata.json"
 
 
@@ -55,6 +57,10 @@ class Episodes:
     @property
     def has_goals(self) -> bool:
         return len(self.episodes) > 0 and all(k in self.episodes[0] for k in GOAL_FIELDS)
+
+    @property
+    def has_final_observations(self) -> bool:
+        return len(self.episodes) > 0 and all(FINAL_OBSERVATION in e for e in self.episodes)
 
     @property
     def discrete(self) -> bool:
@@ -87,6 +93,9 @@ class Episodes:
         if "returns_to_go" in self.episodes[0]:
             names += ("returns_to_go",)
             features["returns_to_go"] = datasets.Sequence(datasets.Value("float32"))
+        if self.has_final_observations:
+            names += (FINAL_OBSERVATION,)
+            features[FINAL_OBSERVATION] = datasets.Sequence(datasets.Value("float32"))
         columns = {k: [e[k] for e in self.episodes] for k in names}
         ds = datasets.Dataset.from_dict(columns, features=features)
         datasets.disable_progress_bars()
@@ -114,10 +123,11 @@ class Episodes:
         except Exception as e:  # a missing, cut-off or garbage Arrow file: pyarrow, datasets and OS errors
             raise SeqrlError(f"{path / 'episodes'} is missing or corrupt (not a readable Arrow dataset: "
                              f"{type(e).__name__})") from None
-        names = FIELDS + tuple(k for k in (*GOAL_FIELDS, "returns_to_go") if k in ds.column_names)
+        names = FIELDS + tuple(k for k in (*GOAL_FIELDS, "returns_to_go", FINAL_OBSERVATION) if k in ds.column_names)
         cols = {k: ds[k] for k in names}
         dtypes = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool,
-                  "achieved_goal": np.float32, "desired_goal": np.float32, "returns_to_go": np.float32}
+                  "achieved_goal": np.float32, "desired_goal": np.float32, "returns_to_go": np.float32,
+                  FINAL_OBSERVATION: np.float32}
         episodes = []
         for i in range(len(ds)):
             ep = {k: np.asarray(cols[k][i], dtype=dtypes.get(k)) for k in names}
@@ -157,7 +167,10 @@ def merge_episodes(parts: list[Episodes]) -> Episodes:
                 raise SeqrlError(f"dataset {i} has a different {key} ({p.metadata.get(key)!r}) than dataset 0 "
                                  f"({first.get(key)!r})")
     md = {**first, "source": " + ".join(str(p.metadata.get("source", "?")) for p in parts)}
-    return Episodes([e for p in parts for e in p.episodes], md)
+    episodes = [e for p in parts for e in p.episodes]
+    if not all(p.has_final_observations for p in parts):  # kept only where every episode has one
+        episodes = [{k: v for k, v in e.items() if k != FINAL_OBSERVATION} for e in episodes]
+    return Episodes(episodes, md)
 
 
 def validate(data: Episodes, observation_space: Optional[dict] = None, action_space: Optional[dict] = None) -> None:
@@ -202,6 +215,12 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 bad = int(np.argwhere(~np.isfinite(a))[0][0])
                 raise SeqrlError(f"episode {i}: field '{k}' has a NaN or inf value at step {bad}")
+        if (FINAL_OBSERVATION in ep) != (FINAL_OBSERVATION in first):
+            raise SeqrlError(f"episode {i}: field '{FINAL_OBSERVATION}' must be in every episode or in none")
+        if FINAL_OBSERVATION in ep and (np.shape(ep[FINAL_OBSERVATION]) != np.shape(ep["observations"])[1:]
+                                        or not np.isfinite(ep[FINAL_OBSERVATION]).all()):
+            raise SeqrlError(f"episode {i}: field '{FINAL_OBSERVATION}' must be one finite observation of shape "
+                             f"{np.shape(ep['observations'])[1:]}; got shape {np.shape(ep[FINAL_OBSERVATION])}")
         if np.ndim(ep["observations"]) != 2:
             raise SeqrlError(f"episode {i}: field 'observations' has shape {np.shape(ep['observations'])}; seqrl "
                              "takes one flat observation vector per step, [T, obs_dim]")

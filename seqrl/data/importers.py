@@ -14,6 +14,7 @@ import numpy as np
 
 from seqrl.data.episodes import METADATA_FILE, Episodes, validate
 from seqrl.data.scores import reference_returns
+from seqrl.data.sharing import HUB_DATA, HUB_METADATA, is_hub_layout, load_hub_layout
 from seqrl.errors import SeqrlError
 
 # D4RL task prefix -> the gymnasium env with the same observation and action spaces (D4RL's ant has 111
@@ -112,6 +113,11 @@ def load_d4rl_hdf5(path: str | Path, env_id: Optional[str] = None) -> Episodes:
                 raise SeqrlError(f"{path}: field '{k}' has {len(f[k])} rows but 'rewards' has {n}")
         timeouts = f["timeouts"][:] if "timeouts" in f else np.zeros(n, bool)
         episodes = split_flat(f["observations"][:], f["actions"][:], f["rewards"][:], f["terminals"][:], timeouts)
+        following = f.get("next_observations")
+        if isinstance(following, h5py.Dataset) and following.shape == f["observations"].shape:
+            ends = np.cumsum([len(e["rewards"]) for e in episodes]) - 1
+            for ep, last in zip(episodes, np.asarray(following[:])[ends]):
+                ep["final_observation"] = np.asarray(last, np.float32)
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     env_id = env_id or attrs.get("env_id") or guess_env_id(path.name)
     md = complete_metadata({"source": str(path), "format": "d4rl-hdf5"}, env_id)
@@ -157,12 +163,37 @@ def load_parquet(path: str | Path, env_id: Optional[str] = None) -> Episodes:
     return load_hub_dt_table(table, str(path), env_id)
 
 
+def looks_like_minari_id(src: str) -> bool:
+    """Minari ids are namespace/env/name-vN (two slashes or more), or an old flat name-vN."""
+    return src.count("/") >= 2 or ("/" not in src and re.search(r"-v\d+$", src) is not None)
+
+
+def download_minari(dataset_id: str, env_id: Optional[str]) -> Episodes:
+    """A Minari dataset that is not local, fetched with Minari's own API (a one-line error offline)."""
+    try:
+        import minari
+
+        minari.download_dataset(dataset_id)
+    except Exception as e:  # no network, unknown id, no remote configured
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise SeqrlError(f"Minari dataset {dataset_id!r} is not downloaded here and could not be fetched ({reason}); "
+                         f"on a machine with a network run `minari download {dataset_id}`") from None
+    return load_minari(dataset_id, env_id)
+
+
 def load_hub_dataset(spec: str, env_id: Optional[str] = None) -> Episodes:
-    """A Hub dataset id in the DT schema, `REPO[:CONFIG]`, e.g.
-    edbeeching/decision_transformer_gym_replay:hopper-medium-v2."""
+    """A Hub dataset id, `REPO[:CONFIG]`: one `seqrl data push` wrote (seqrl_dataset.json beside the Parquet),
+    or one in the DT schema, e.g. edbeeching/decision_transformer_gym_replay:hopper-medium-v2."""
     import datasets
+    from huggingface_hub import snapshot_download
 
     repo, _, name = spec.partition(":")
+    try:
+        local = Path(snapshot_download(repo, repo_type="dataset", allow_patterns=[HUB_METADATA, HUB_DATA]))
+    except Exception:  # offline or not there: datasets' own loader below says which
+        local = None
+    if local is not None and is_hub_layout(local):
+        return load_hub_layout(local, spec)
     try:
         ds = datasets.load_dataset(repo, name or None, split="train")
     except Exception as e:  # offline, unknown repo, unknown config: all end here
@@ -195,6 +226,9 @@ def load_minari(dataset_id: str, env_id: Optional[str] = None) -> Episodes:
         if goal_env:
             record["achieved_goal"] = np.asarray(obs["achieved_goal"][:t], np.float32)
             record["desired_goal"] = np.asarray(obs["desired_goal"][:t], np.float32)
+        observations = obs["observation"] if goal_env else obs
+        if len(observations) == t + 1:
+            record["final_observation"] = np.asarray(observations[t], np.float32)
         episodes.append(record)
     md: dict[str, Any] = {"source": dataset_id, "format": "minari"}
     spec_env = ds.spec.env_spec
@@ -219,7 +253,11 @@ def load_source(src: str, env_id: Optional[str] = None) -> Episodes:
     if not src:
         raise SeqrlError("no dataset given (--dataset)")
     path = Path(src)
-    if path.is_dir() and (path / METADATA_FILE).is_file():
+    if path.is_dir() and is_hub_layout(path):
+        data = load_hub_layout(path, src)
+        if env_id:
+            data.metadata["env_id"] = env_id
+    elif path.is_dir() and (path / METADATA_FILE).is_file():
         data = Episodes.load(path)
         if env_id:
             data.metadata["env_id"] = env_id
@@ -248,6 +286,8 @@ def _load_by_id(src: str, env_id: Optional[str]) -> Episodes:
         local = set()
     if src in local:
         return load_minari(src, env_id)
+    if looks_like_minari_id(src):
+        return download_minari(src, env_id)
     if "/" in src and not src.startswith((".", "/")):
         return load_hub_dataset(src, env_id)
     raise SeqrlError(f"dataset {src!r} not found: not a path, a local Minari dataset or a Hub id")

@@ -20,6 +20,7 @@ from seqrl.evaluation.progress import Progress
 from seqrl.policies.base import Policy
 
 RECORDED = ("observations", "actions", "rewards", "terminations", "truncations", "achieved_goal", "desired_goal")
+FINAL = "final_observation"
 
 
 @dataclass
@@ -38,6 +39,7 @@ class Recorder:
 
     def __init__(self, episodes: int):
         self.traj: list[dict[str, list]] = [{k: [] for k in RECORDED} for _ in range(episodes)]
+        self.final: list[Optional[np.ndarray]] = [None] * episodes  # the observation after each last step
 
     def add(self, episode: int, obs: tuple, action: np.ndarray, reward: float, terminated: bool,
             truncated: bool) -> None:
@@ -52,9 +54,17 @@ class Recorder:
             rec["achieved_goal"].append(obs[1])
             rec["desired_goal"].append(obs[2])
 
+    def finish(self, episode: int, obs: tuple) -> None:
+        """obs: (observation, achieved_goal, desired_goal) after the episode's last step."""
+        self.final[episode] = np.asarray(obs[0], np.float32)
+
     def episodes(self) -> list[dict[str, np.ndarray]]:
-        return [{k: (np.asarray(v, np.float32) if k == "rewards" else np.asarray(v) if k in (
-            "terminations", "truncations") else np.stack(v)) for k, v in t.items() if v} for t in self.traj]
+        out = []
+        for t, final in zip(self.traj, self.final):
+            ep = {k: (np.asarray(v, np.float32) if k == "rewards" else np.asarray(v) if k in (
+                "terminations", "truncations") else np.stack(v)) for k, v in t.items() if v}
+            out.append({**ep, FINAL: final} if final is not None else ep)
+        return out
 
 
 class EnvSlots:
@@ -142,6 +152,8 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
                 recorder.add(ep, obs, actions[j], reward, terminated, truncated)
             last_reward[slot] = reward
             if terminated or truncated:
+                if recorder is not None:
+                    recorder.finish(ep, envs.obs[slot])
                 finished.append(int(slot))
         shown.step(len(slots), len(finished))
         if finished:
