@@ -31,6 +31,7 @@ from common import machine, write_json  # noqa: E402
 
 from seqrl.data.episodes import Episodes  # noqa: E402
 from seqrl.files import load_tensors  # noqa: E402
+from seqrl.training.checkpoints import OLD_PREFIX, TMP_PREFIX  # noqa: E402
 
 STEPS = 30
 CHECKPOINT_FILES = {"config.json", "model.safetensors", "optimizer.safetensors", "optimizer.json",
@@ -65,15 +66,21 @@ def run_to_end(data: Path, out: Path, resume: bool) -> None:
         raise SystemExit(f"training failed: {r.stderr.strip().splitlines()[-1]}")
 
 
-def kill_during(data: Path, out: Path, resume: bool, delay: float) -> bool:
-    """Start a run, wait until it trains (its metrics file exists), SIGKILL it `delay` s later; -> killed."""
+def kill_during(data: Path, out: Path, resume: bool, delay: float, at: str = "") -> bool:
+    """Start a run, wait until it trains (its metrics file grows), then SIGKILL it `delay` s later, or, with
+    `at` (a hidden-name prefix), the moment such a directory appears (busy polling); -> killed."""
     proc = subprocess.Popen(command(data, out, resume), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             env=ENV)
     marker = out / "metrics.jsonl"
     start_size = marker.stat().st_size if marker.exists() else -1
     while proc.poll() is None and not (marker.exists() and marker.stat().st_size != start_size):
         time.sleep(0.002)
-    time.sleep(delay)
+    if at:
+        root = out / "checkpoints"
+        while proc.poll() is None and not (root.is_dir() and any(p.name.startswith(at) for p in os.scandir(root))):
+            pass
+    else:
+        time.sleep(delay)
     if proc.poll() is not None:
         return False
     os.kill(proc.pid, signal.SIGKILL)
@@ -136,8 +143,11 @@ def main() -> None:
         for i in range(args.trials):
             out = root / f"trial-{i}"
             kills, seen, bad_dirs = 0, [], []
-            for attempt in range(2 if i % 3 == 0 else 1):  # every third trial is killed twice
-                if kill_during(data, out, resume=attempt > 0, delay=rng.uniform(0, loop_seconds)):
+            # every third trial is killed twice; trials 1, 5, 9, ... at the start of an old checkpoint's removal,
+            # 2, 6, 10, ... at the start of a checkpoint's write, the others at a random moment
+            at = {1: OLD_PREFIX, 2: TMP_PREFIX}.get(i % 4, "")
+            for attempt in range(2 if i % 3 == 0 else 1):
+                if kill_during(data, out, resume=attempt > 0, delay=rng.uniform(0, loop_seconds), at=at):
                     kills += 1
                     seen += leftovers(out)
                     bad_dirs += incomplete_checkpoints(out)

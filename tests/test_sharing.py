@@ -27,7 +27,8 @@ def test_collected_episodes_keep_their_final_observation(reacher_data):
 
 
 def test_data_push_dry_run_reads_back_identically(reacher_data, tmp_path, monkeypatch):
-    assert main(["data", "push", str(reacher_data), "--repo-id", "user/reacher", "--dry-run", str(tmp_path / "up")]) == 0
+    up = str(tmp_path / "up")
+    assert main(["data", "push", str(reacher_data), "--repo-id", "user/reacher", "--dry-run", up]) == 0
     files = sorted(str(p.relative_to(tmp_path / "up")) for p in (tmp_path / "up").rglob("*") if p.is_file())
     assert files == ["README.md", "data/train-00000-of-00001.parquet", "seqrl_dataset.json"]
     card = (tmp_path / "up" / "README.md").read_text()
