@@ -102,3 +102,34 @@ def test_training_forward_drops_and_repeats():
     assert not torch.allclose(a, clean, atol=1e-3)
     a.sum().backward()
     assert all(p.grad is not None for n, p in gpt.named_parameters() if p.requires_grad and "wpe" not in n)
+
+
+@pytest.mark.parametrize("batch", [1, 7])
+def test_dropped_attention_equals_the_plain_expression(batch, monkeypatch):
+    """Same values (bitwise) and gradients as softmax(mask(q k^T s)) with `dropout` @ v, also split in chunks."""
+    import seqrl.models.backbone as backbone
+    from seqrl.models.backbone import DroppedAttention
+
+    monkeypatch.setattr(backbone, "ATTENTION_CHUNK_BYTES", 3 * 2 * 24 * 24 * 4)  # 3 rows per chunk
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(batch, 2, 24, 8, requires_grad=True) for _ in range(3))
+    allowed = causal_mask((torch.rand(batch, 24) > 0.2).long())
+    grad = torch.randn(batch, 2, 24, 8)
+    torch.manual_seed(3)
+    scores = (q @ k.transpose(-1, -2)) * 0.35
+    weights = scores.masked_fill(~allowed, torch.finfo(scores.dtype).min).softmax(-1)
+    plain = dropout(weights, 0.1, True) @ v
+    plain.backward(grad)
+    want = [x.grad.clone() for x in (q, k, v)]
+    for x in (q, k, v):
+        x.grad = None
+    torch.manual_seed(3)
+    ours = DroppedAttention.apply(q, k, v, allowed, 0.1, 0.35)
+    ours.backward(grad)
+    assert torch.equal(ours, plain)
+    for w, x in zip(want, (q, k, v)):
+        torch.testing.assert_close(x.grad, w, rtol=1e-5, atol=1e-6)
+    after_ours = torch.get_rng_state()
+    torch.manual_seed(3)
+    dropout(weights, 0.1, True)
+    assert torch.equal(after_ours, torch.get_rng_state())  # the same random draws, so resumed runs repeat

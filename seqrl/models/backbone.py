@@ -50,6 +50,71 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     return x * keep
 
 
+ATTENTION_CHUNK_BYTES = 4 << 20  # DroppedAttention works on this many bytes of [heads, Lq, Lk] scores at a time
+
+
+def dropout_keep(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
+    """The keep mask `dropout` draws for a tensor of `shape` (bool, same random bits), without applying it."""
+    numel = int(np.prod(shape))
+    drop = round(p * 65536)
+    words = torch.empty((numel + 3) // 4, dtype=torch.int64, device=device).random_(-2**63, 2**63 - 1)
+    return words.view(torch.int16)[:numel].view(shape) >= drop - 32768
+
+
+class DroppedAttention(torch.autograd.Function):
+    """softmax(mask(q k^T * scale)) with dropout (`dropout`'s bits and rate), @ v: the same values as the
+    plain expression, without keeping [B, heads, Lq, Lk] float tensors for the backward pass.
+
+    The forward and backward passes run a few batch rows at a time (ATTENTION_CHUNK_BYTES); the backward
+    recomputes the softmax from q and k, and keeps only the dropout's keep mask (one byte per weight).
+    q: [B, heads, Lq, hd]; k, v: [B, heads, Lk, hd]; allowed: [B, 1, Lq, Lk] bool.  -> [B, heads, Lq, hd]
+    """
+
+    @staticmethod
+    def forward(ctx, q, k, v, allowed, p, scale):
+        b, heads, lq, _ = q.shape
+        keep = dropout_keep(torch.Size((b, heads, lq, k.shape[2])), p, q.device)
+        inv = 65536 / (65536 - round(p * 65536))
+        blocked = ~allowed
+        out = torch.empty_like(q)
+        zero = torch.zeros((), dtype=q.dtype, device=q.device)
+        for rows in DroppedAttention.chunks(q, k):
+            weights = DroppedAttention.weights(q[rows], k[rows], blocked[rows], scale)
+            torch.matmul(torch.where(keep[rows], weights.mul_(inv), zero), v[rows], out=out[rows])
+        ctx.save_for_backward(q, k, v, blocked, keep)
+        ctx.scale, ctx.inv = scale, inv
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        q, k, v, blocked, keep = ctx.saved_tensors
+        grad = grad.contiguous()
+        dq, dk, dv = torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
+        zero = torch.zeros((), dtype=q.dtype, device=q.device)
+        for rows in DroppedAttention.chunks(q, k):
+            weights = DroppedAttention.weights(q[rows], k[rows], blocked[rows], ctx.scale)
+            kept = keep[rows]
+            g = grad[rows]
+            torch.matmul(torch.where(kept, weights * ctx.inv, zero).transpose(-1, -2), g, out=dv[rows])
+            ds = torch.where(kept, torch.matmul(g, v[rows].transpose(-1, -2)).mul_(ctx.inv), zero)
+            ds.sub_((ds * weights).sum(-1, keepdim=True)).mul_(weights)  # softmax's backward
+            torch.matmul(ds, k[rows], out=dq[rows]).mul_(ctx.scale)
+            torch.matmul(ds.transpose(-1, -2), q[rows], out=dk[rows]).mul_(ctx.scale)
+        return dq, dk, dv, None, None, None
+
+    @staticmethod
+    def weights(q: torch.Tensor, k: torch.Tensor, blocked: torch.Tensor, scale: float) -> torch.Tensor:
+        scores = torch.matmul(q, k.transpose(-1, -2)).mul_(scale)
+        return scores.masked_fill_(blocked, torch.finfo(scores.dtype).min).softmax(-1)
+
+    @staticmethod
+    def chunks(q: torch.Tensor, k: torch.Tensor) -> list[slice]:
+        b, heads, lq, _ = q.shape
+        per_row = heads * lq * k.shape[2] * q.element_size()
+        step = max(1, ATTENTION_CHUNK_BYTES // per_row)
+        return [slice(i, min(i + step, b)) for i in range(0, b, step)]
+
+
 def causal_mask(attention_mask: torch.Tensor, band: Optional[int] = None) -> torch.Tensor:
     """[B, L] (1 = valid) -> [B, 1, L, L] bool (True = may attend): causal over valid keys.
 
@@ -100,10 +165,8 @@ def _attend(block: nn.Module, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
     attn, mlp = block.attn, block.mlp
     b, nq, h = x.shape
     p_attn = attn.attn_dropout.p if training else 0.0
-    if p_attn > 0:  # CPU's fused attention has no dropout: the math, with the fast dropout above
-        scores = (q @ k.transpose(-1, -2)) * attn.scaling
-        weights = scores.masked_fill(~allowed, torch.finfo(scores.dtype).min).softmax(-1)
-        o = dropout(weights, p_attn, training) @ v
+    if p_attn > 0:  # CPU's fused attention has no dropout: attention with dropout, in batch chunks
+        o = DroppedAttention.apply(q, k, v, allowed, p_attn, attn.scaling)
     else:
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, scale=attn.scaling)
     x = x + dropout(_linear(attn.c_proj, o.transpose(1, 2).reshape(b, nq, h)), attn.resid_dropout.p, training)
