@@ -51,7 +51,8 @@ class TrainConfig:
     warmup_steps: int = 10_000
     """Linear learning-rate warmup from 0 to --lr over this many steps."""
     schedule: str = "constant"
-    """Learning rate after warmup: constant (DT paper) or cosine (decays to 10%% of --lr at --steps)."""
+    """Learning rate after warmup: constant (DT paper), cosine (decays to 10%% of --lr at --steps) or linear
+    (decays to 0 at --steps)."""
     grad_clip: float = 0.25
     """Clip the global gradient norm to this value (0 disables)."""
     mixed_precision: str = "no"
@@ -81,6 +82,12 @@ class TrainConfig:
     """Training windows: start (a uniformly drawn step starts the window, which is cut at the episode end and
     left-padded: the sampling of the DT paper's code, CORL and the HF blog) or end (the drawn step ends the window,
     which reaches back K steps, left-padded at episode starts)."""
+    ema: float = 0.0
+    """Keep an exponential moving average of the weights with this decay per step (e.g. 0.999): the average
+    is what periodic evaluations see and what is saved; training continues on the raw weights (0: none)."""
+    val_fraction: float = 0.0
+    """Hold out this fraction of the episodes (at least one) and log the loss on them (val/loss, val/...)
+    with every log line: a sign of overfitting without rollouts (0: train on every episode)."""
     top_percent: float = 100.0
     """Train only on the best X%% of episodes by return (filtered BC with --algo bc: 10, 25, 40; 100 = all)."""
     threads: int = 0

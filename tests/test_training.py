@@ -179,7 +179,8 @@ def test_resumes_a_checkpoint_written_before_a_model_option_existed(synthetic, t
 
 
 @pytest.mark.parametrize("kw, message", [
-    ({"steps": 0}, "--steps must be > 0"), ({"schedule": "linear"}, "--schedule must be one of"),
+    ({"steps": 0}, "--steps must be > 0"), ({"schedule": "step"}, "--schedule must be one of"),
+    ({"ema": 1.0}, "--ema must lie in"), ({"val_fraction": 1.0}, "--val-fraction"),
     ({"mixed_precision": "int8"}, "--mixed-precision"), ({"batch_size": -1}, "--batch-size"),
 ])
 def test_bad_options(synthetic, tmp_path, kw, message):
@@ -194,6 +195,53 @@ def test_lr_schedule():
     assert lr_factor(10, c) == pytest.approx(1.0) and lr_factor(110, c) == pytest.approx(0.1)
     assert lr_factor(60, c) == pytest.approx(0.55)
     assert lr_factor(500, TrainConfig(warmup_steps=10)) == 1.0
+    lin = TrainConfig(warmup_steps=10, steps=110, schedule="linear")
+    assert lr_factor(10, lin) == 1.0 and lr_factor(60, lin) == pytest.approx(0.5) and lr_factor(110, lin) == 0.0
+
+
+def test_ema_is_what_is_saved_and_resumes_exactly(synthetic, tmp_path):
+    """With --ema the saved model is the average (by hand: avg <- d avg + (1 - d) w after every step), and a
+    run resumed from a checkpoint ends with the same raw weights and the same average."""
+    from seqrl.training.optim import EMA
+
+    straight = tmp_path / "straight"
+    fit(cfg(straight, ema=0.9), TINY_DT, synthetic)
+    part = tmp_path / "part"
+    fit(cfg(part, steps=3, ema=0.9), TINY_DT, synthetic)
+    fit(cfg(part, ema=0.9, resume=True), TINY_DT, synthetic)
+    for name in ("model.safetensors", "checkpoints/step-6/model.safetensors", "checkpoints/step-6/raw.safetensors"):
+        a, b = load_file(str(straight / name)), load_file(str(part / name))
+        assert all(torch.equal(a[k], b[k]) for k in a), name
+    raw = load_file(str(straight / "checkpoints" / "step-6" / "raw.safetensors"))
+    avg = load_file(str(straight / "model.safetensors"))
+    assert any(not torch.equal(raw[k], avg[k]) for k in raw if k.endswith("weight"))
+    model = torch.nn.Linear(2, 1)
+    ema = EMA(model, 0.9)
+    start = model.weight.detach().clone()
+    with torch.no_grad():
+        model.weight.add_(1.0)
+    ema.update(model)
+    torch.testing.assert_close(ema.shadow["weight"], start + 0.1)
+    with ema.applied(model):
+        torch.testing.assert_close(model.weight, start + 0.1)
+    torch.testing.assert_close(model.weight, start + 1.0)
+
+
+def test_validation_loss_is_logged_on_held_out_episodes(synthetic, tmp_path):
+    from seqrl.training.trainer import split_validation
+
+    train, held = split_validation(synthetic, 0.4, seed=3)
+    assert len(train) == 3 and len(held) == 2
+    kept = {id(e) for e in train.episodes} | {id(e) for e in held.episodes}
+    assert kept == {id(e) for e in synthetic.episodes}  # a partition
+    out = tmp_path / "run"
+    fit(cfg(out, val_fraction=0.4), TINY_DT, synthetic)
+    logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(x["val/loss"] > 0 for x in logged) and len({x["val/loss"] for x in logged}) > 1
+    again = tmp_path / "again"
+    fit(cfg(again, val_fraction=0.4), TINY_DT, synthetic)
+    assert [json.loads(x)["val/loss"] for x in (again / "metrics.jsonl").read_text().splitlines()] == [
+        x["val/loss"] for x in logged]
 
 
 def test_bf16_mixed_precision_trains(synthetic, tmp_path):

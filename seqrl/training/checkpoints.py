@@ -9,6 +9,7 @@ when the next run starts. A checkpoint is also a model directory (`seqrl eval OU
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -24,12 +25,14 @@ from seqrl.data.windows import WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.files import load_tensors, read_json_object
 from seqrl.hub import SAVE_PREFIX, WEIGHTS_NAME, save_pretrained, write_model_files
+from seqrl.training.optim import EMA
 
 CHECKPOINT_DIR = "checkpoints"
 OPTIMIZER_TENSORS = "optimizer.safetensors"
 OPTIMIZER_SETTINGS = "optimizer.json"
 LEGACY_OPTIMIZER = "optimizer.pt"  # written by seqrl 0.1 checkpoints: torch.save, read with weights_only=True
 STATE_FILE = "state.json"
+RAW_WEIGHTS = "raw.safetensors"  # with --ema: the weights training continues from (model.safetensors: the average)
 TMP_PREFIX, OLD_PREFIX = ".tmp-step-", ".old-step-"
 FINGERPRINT_BYTES = 1 << 20  # a local dataset's fingerprint hashes its files' sizes and first MiB
 # options a resumed run may change (--steps only with a constant schedule: cosine decays toward --steps)
@@ -127,8 +130,10 @@ def _rng_state(sampler: WindowSampler) -> dict[str, torch.Tensor]:
 
 def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimizer: Any, scheduler: Any,
                     sampler: WindowSampler, training_dict: dict[str, Any], keep: int,
-                    model_dict: dict[str, Any]) -> Path:
-    """Write OUT/checkpoints/step-N atomically (temporary directory, then rename); keep the newest `keep`."""
+                    model_dict: dict[str, Any], ema: Optional[EMA] = None) -> Path:
+    """Write OUT/checkpoints/step-N atomically (temporary directory, then rename); keep the newest `keep`.
+    With an EMA, model.safetensors holds the averaged weights (the model to evaluate) and raw.safetensors
+    the ones training continues from."""
     root = out / CHECKPOINT_DIR
     final = root / f"step-{step}"
     tmp = root / f"{TMP_PREFIX}{step}"
@@ -139,7 +144,12 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
     accelerator.wait_for_everyone()
     save_file(_rng_state(sampler), str(tmp / f"rng-{accelerator.process_index}.safetensors"))
     if accelerator.is_main_process:
-        write_model_files(accelerator.unwrap_model(model), tmp, {**training_dict, "trained_steps": step})
+        unwrapped = accelerator.unwrap_model(model)
+        if ema is not None:
+            save_file({k: v.detach().cpu().contiguous() for k, v in unwrapped.state_dict().items()},
+                      str(tmp / RAW_WEIGHTS))
+        with ema.applied(unwrapped) if ema is not None else contextlib.nullcontext(unwrapped) as evaluated:
+            write_model_files(evaluated, tmp, {**training_dict, "trained_steps": step})
         tensors, settings = optimizer_files(optimizer.state_dict())
         save_file(tensors, str(tmp / OPTIMIZER_TENSORS))
         (tmp / OPTIMIZER_SETTINGS).write_text(json.dumps(settings))
@@ -154,7 +164,9 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
         if final.exists():
             remove_checkpoint(final)
         os.replace(tmp, final)
-        save_pretrained(accelerator.unwrap_model(model), out, {**training_dict, "trained_steps": step})
+        unwrapped = accelerator.unwrap_model(model)
+        with ema.applied(unwrapped) if ema is not None else contextlib.nullcontext(unwrapped) as evaluated:
+            save_pretrained(evaluated, out, {**training_dict, "trained_steps": step})
         for old in checkpoints(out)[:-keep]:
             remove_checkpoint(old)
     accelerator.wait_for_everyone()
@@ -162,7 +174,8 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
 
 
 def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, scheduler: Any,
-                    sampler: WindowSampler, training_dict: dict[str, Any], model_cfg: Any) -> int:
+                    sampler: WindowSampler, training_dict: dict[str, Any], model_cfg: Any,
+                    ema: Optional[EMA] = None) -> int:
     """Restore everything saved by save_checkpoint; returns the step to continue from.
 
     A model option the checkpoint does not record (added to seqrl after it was written) counts as its default.
@@ -187,7 +200,14 @@ def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, sc
     if state["num_processes"] != accelerator.num_processes:
         raise SeqrlError(f"checkpoint was written by {state['num_processes']} processes, this run has "
                          f"{accelerator.num_processes}")
-    accelerator.unwrap_model(model).load_state_dict(load_tensors(path / WEIGHTS_NAME))
+    unwrapped = accelerator.unwrap_model(model)
+    if ema is not None:
+        averaged = load_tensors(path / WEIGHTS_NAME)
+        unwrapped.load_state_dict(load_tensors(path / RAW_WEIGHTS))
+        for name in ema.shadow:
+            ema.shadow[name].copy_(averaged[name])
+    else:
+        unwrapped.load_state_dict(load_tensors(path / WEIGHTS_NAME))
     optimizer.load_state_dict(read_optimizer(path))
     scheduler.load_state_dict(state["scheduler"])
     if accelerator.scaler is not None and "scaler" in state:

@@ -7,6 +7,7 @@ evaluate and checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib.util
 import json
@@ -33,13 +34,29 @@ from seqrl.files import write_atomic
 from seqrl.heads import get_head
 from seqrl.hub import save_pretrained
 from seqrl.training.checkpoints import CHECKPOINT_DIR, checkpoints, clean_leftovers, load_checkpoint, save_checkpoint
-from seqrl.training.optim import lr_factor, param_groups
+from seqrl.training.optim import EMA, lr_factor, param_groups
 
 METRICS_FILE = "metrics.jsonl"
 TRACKERS = ("none", "wandb", "tensorboard")
 TRACKER_PACKAGES = {"wandb": "wandb", "tensorboard": "tensorboard"}
 SAMPLER_SEED_STRIDE = 7919  # sampler seed = seed * stride + process index: one stream per (seed, process)
 PERIODIC_EVAL_SEED = 10_000  # periodic evaluations reset episode i with this + i, apart from `seqrl eval`'s seeds
+VAL_SEED_OFFSET = 104_729  # held-out episodes and their windows are drawn with seed + this, apart from training's
+VAL_BATCHES = 4  # fixed held-out batches the validation loss averages over
+
+
+def split_validation(data: Episodes, fraction: float, seed: int) -> tuple[Episodes, Optional[Episodes]]:
+    """(training episodes, held-out episodes): `fraction` of the episodes (at least one, leaving one to train
+    on) drawn with `seed`; (data, None) for fraction 0."""
+    if fraction <= 0:
+        return data, None
+    if len(data) < 2:
+        raise SeqrlError("--val-fraction needs at least 2 episodes")
+    n = min(len(data) - 1, max(1, round(fraction * len(data))))
+    held = set(np.random.default_rng(seed + VAL_SEED_OFFSET).choice(len(data), n, replace=False).tolist())
+    pick = lambda keep: Episodes([e for i, e in enumerate(data.episodes) if (i in held) != keep],  # noqa: E731
+                                 data.metadata)
+    return pick(True), pick(False)
 
 
 def top_percent_weights(data: Episodes, percent: float) -> Optional[torch.Tensor]:
@@ -68,7 +85,11 @@ def check_train_config(cfg: TrainConfig) -> None:
     check_positive(cfg.threads, "--threads", allow_zero=True)
     if not 0 < cfg.top_percent <= 100:
         raise SeqrlError(f"--top-percent must be in (0, 100]; got {cfg.top_percent}")
-    check_choice(cfg.schedule, ("constant", "cosine"), "--schedule")
+    check_choice(cfg.schedule, ("constant", "cosine", "linear"), "--schedule")
+    if not 0 <= cfg.ema < 1:
+        raise SeqrlError(f"--ema must lie in [0, 1) (0: no average); got {cfg.ema}")
+    if not 0 <= cfg.val_fraction < 1:
+        raise SeqrlError(f"--val-fraction must lie in [0, 1); got {cfg.val_fraction}")
     check_choice(cfg.mixed_precision, ("no", "bf16", "fp16"), "--mixed-precision")
     check_choice(cfg.log_with, TRACKERS, "--log-with")
     if cfg.log_with != "none" and importlib.util.find_spec(TRACKER_PACKAGES[cfg.log_with]) is None:
@@ -108,6 +129,13 @@ class Run:
     scheduler: Any
     sampler: WindowSampler
     training_dict: dict[str, Any]  # the resolved TrainConfig as saved in config.json and checkpoints
+    ema: Optional[EMA] = None  # --ema: the average that is evaluated and saved
+    val_batches: list = field(default_factory=list)  # --val-fraction: fixed batches of held-out windows
+
+    def evaluated(self) -> Any:
+        """The unwrapped model as evaluated and saved: with the EMA's weights in place, if there is one."""
+        model = self.accelerator.unwrap_model(self.model)
+        return self.ema.applied(model) if self.ema is not None else contextlib.nullcontext(model)
 
     @property
     def main(self) -> bool:
@@ -154,6 +182,7 @@ def setup(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> 
     if existing and not cfg.resume:
         raise SeqrlError(f"{out} already holds a run (checkpoint {existing[-1].name}); pass --resume or a new --out")
     data = data if data is not None else load_source(cfg.dataset, cfg.env)
+    data, held_out = split_validation(data, cfg.val_fraction, cfg.seed)
     spec = DataSpec.from_episodes(data, cfg.dataset)
     if cfg.log_with == "wandb":
         os.environ.setdefault("WANDB_MODE", "offline")
@@ -174,18 +203,26 @@ def setup(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> 
                             hindsight_goals=needs.hindsight_goals, anchor=cfg.window_anchor)
     run = Run(cfg, model_cfg, spec, out, accelerator, model, optimizer, scheduler, sampler,
               to_jsonable(replace(cfg, resume=False)))
+    if cfg.ema:
+        run.ema = EMA(accelerator.unwrap_model(model), cfg.ema)
+    if held_out is not None:
+        held = FlatEpisodes(held_out, discount=needs.discount, termination_penalty=needs.termination_penalty)
+        val = WindowSampler(held, needs.context_len, cfg.batch_size, seed=cfg.seed + VAL_SEED_OFFSET,
+                            hindsight_goals=needs.hindsight_goals, anchor=cfg.window_anchor)
+        run.val_batches = [val.sample() for _ in range(VAL_BATCHES)]
 
     start = 0
     if cfg.resume and existing:
         start = load_checkpoint(existing[-1], accelerator, model, optimizer, scheduler, sampler, run.training_dict,
-                                model_cfg)
+                                model_cfg, run.ema)
         if run.main:
             print(f"resumed from {existing[-1]} (step {start})")
     elif cfg.resume and run.main:
         print(f"no checkpoint in {out / CHECKPOINT_DIR}; starting from step 0")
     if run.main:
         out.mkdir(parents=True, exist_ok=True)
-        save_pretrained(accelerator.unwrap_model(model), out, {**run.training_dict, "trained_steps": start})
+        with run.evaluated() as evaluated:
+            save_pretrained(evaluated, out, {**run.training_dict, "trained_steps": start})
         _truncate_metrics(out / METRICS_FILE, start)
     if cfg.warmup_steps > cfg.steps and run.main:
         print(f"warning: --warmup-steps {cfg.warmup_steps} exceeds --steps {cfg.steps}: the learning rate never "
@@ -215,6 +252,8 @@ def train_step(run: Run, window: LogWindow, step: int) -> None:
                 accelerator.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             run.optimizer.step()
             run.optimizer.zero_grad(set_to_none=True)
+            if run.ema is not None and accelerator.sync_gradients:
+                run.ema.update(accelerator.unwrap_model(model))
         window.add(loss, {k: float(v) for k, v in output.metrics.items()})
     run.scheduler.step()
 
@@ -236,11 +275,26 @@ def log_metrics(run: Run, metrics: dict[str, float], step: int) -> None:
             f.write(json.dumps({"step": step, **metrics}) + "\n")
 
 
+def validation_metrics(run: Run) -> dict[str, float]:
+    """The head's loss and metrics on the held-out batches (eval mode: no dropout), as val/*."""
+    if not run.val_batches:
+        return {}
+    sums: dict[str, float] = {}
+    with run.evaluated() as model, torch.no_grad():
+        was_training = model.training
+        model.eval()
+        for batch in run.val_batches:
+            output = model(batch.to(run.accelerator.device))
+            for k, v in {"loss": output.loss, **output.metrics}.items():
+                sums[f"val/{k}"] = sums.get(f"val/{k}", 0.0) + float(v)
+        model.train(was_training)
+    return {k: v / len(run.val_batches) for k, v in sums.items()}
+
+
 def periodic_eval(run: Run, step: int, bar: Any) -> None:
     """Roll the current model out in its env (main process), log the result, and return to training."""
     if run.main:
-        model = run.accelerator.unwrap_model(run.model)
-        with torch.random.fork_rng():
+        with torch.random.fork_rng(), run.evaluated() as model:
             results = evaluate_during_training(model, run.cfg, run.spec)
         log_metrics(run, results, step)
         bar.write(f"step {step}: eval return {results['eval/mean_return']:.1f}"
@@ -276,7 +330,7 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
         done = step + 1
         bar.update(1)
         if done % cfg.log_every == 0 or done == cfg.steps:
-            metrics = window.means(cfg.grad_accum, run.scheduler.get_last_lr()[0])
+            metrics = {**window.means(cfg.grad_accum, run.scheduler.get_last_lr()[0]), **validation_metrics(run)}
             bar.set_postfix(loss=f"{metrics['loss']:.4f}", sps=f"{metrics['steps_per_s']:.1f}")
             log_metrics(run, metrics, done)
             window = LogWindow()
@@ -284,11 +338,11 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
             periodic_eval(run, done, bar)
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             save_checkpoint(run.out, done, run.accelerator, run.model, run.optimizer, run.scheduler, run.sampler,
-                            run.training_dict, cfg.keep_checkpoints, dataclasses.asdict(model_cfg))
+                            run.training_dict, cfg.keep_checkpoints, dataclasses.asdict(model_cfg), run.ema)
     bar.close()
     if run.main:
-        save_pretrained(run.accelerator.unwrap_model(run.model), run.out,
-                        {**run.training_dict, "trained_steps": cfg.steps})
+        with run.evaluated() as evaluated:
+            save_pretrained(evaluated, run.out, {**run.training_dict, "trained_steps": cfg.steps})
     if run.tracking:
         run.accelerator.end_training()
     run.accelerator.wait_for_everyone()
