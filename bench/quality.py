@@ -30,6 +30,10 @@ from common import RESULTS, ROOT, dataset_path, merge_rows, train_minutes  # noq
 HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps)
     "dt": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start"],  # DT's default windows
     "dt-end": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "end"],
+    # the paper's DT with an exponential moving average of the weights (evaluated and saved), or with the
+    # learning rate decayed linearly to 0 at the last step: two recipes for a dependable last checkpoint
+    "dt-ema": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start", "--ema", "0.999"],
+    "dt-lin": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start", "--schedule", "linear"],
     # each token sees its last 20 steps (as in the paper's window) at every layer; 60-step windows hold the
     # 3 layers' reach, 22 of them about the paper's 64 x 20 steps per batch; evaluation streams a KV cache
     "dt-band": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start", "--attention-band", "20",

@@ -32,6 +32,8 @@ HEAD_LABELS = {
     "dt": "seqrl DT (windows start at the drawn step: the default)",
     "dt-end": "seqrl DT, `--window-anchor end` (earlier forward)",
     "dt-gpt2model": "seqrl DT, earlier forward (transformers GPT2Model's, torch dropout)",
+    "dt-ema": "seqrl DT, `--ema 0.999` (the average evaluated and saved)",
+    "dt-lin": "seqrl DT, `--schedule linear` (learning rate to 0 at the last step)",
     "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
     "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; medium-replay seed 0 trained with the earlier forward)",
     "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
