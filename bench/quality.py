@@ -136,7 +136,7 @@ def main() -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     cells = [(d, h, s) for d in args.datasets for h in args.heads for s in args.seeds]
-    steps = {"dt": args.steps_dt, "dt-end": args.steps_dt, "dt-band": args.steps_dt, "tt": args.steps_tt}
+    steps = {**{h: args.steps_dt for h in HEADS if h.startswith("dt")}, "tt": args.steps_tt}
     command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])
     written = Lock()
 
