@@ -170,6 +170,22 @@ def legacy_optimizer(w, d):
     return resume_args(w, run), run
 
 
+def banded_model(w, d: Path) -> Path:
+    out = d / "banded"
+    code, err = cli("train", "--dataset", w["data"], "--out", out, "--steps", "1", *TINY, "--attention-band", "2")
+    assert code == 0, err
+    return out
+
+
+def transformers_model(d: Path, **settings) -> Path:
+    from transformers import DecisionTransformerConfig, DecisionTransformerModel
+
+    path = d / "hf"
+    DecisionTransformerModel(DecisionTransformerConfig(state_dim=10, act_dim=2, hidden_size=16, n_layer=1,
+                                                       **settings)).save_pretrained(path)
+    return path
+
+
 def changed_dataset(w, d):
     data = seqrl_dataset(w, d)
     code, err = cli("train", "--dataset", data, "--out", d / "r", "--steps", "1", *TINY)
@@ -309,6 +325,29 @@ CASES: dict[str, tuple[Case, str]] = {
     "save-eval with a slash": (lambda w, d: evaluate(w, d, "--save-eval", "a/b"), "--save-eval takes a plain name"),
     "normalized target without references": (lambda w, d: evaluate(w, d, "--target-normalized", "50"),
                                              "--target-normalized needs reference returns"),
+    "transformers model without statistics": (lambda w, d: evaluate(w, d, model=transformers_model(d)),
+                                              "pass --return-scale, --context-len, --dataset"),
+    "transformers model without return scale": (lambda w, d: evaluate(w, d, "--dataset", w["data"], "--context-len",
+                                                                      "4", model=transformers_model(d)),
+                                                "pass --return-scale"),
+    "transformers model without tanh": (lambda w, d: evaluate(w, d, "--dataset", w["data"], "--context-len", "4",
+                                                              "--return-scale", "1",
+                                                              model=transformers_model(d, action_tanh=False)),
+                                        "action_tanh=False"),
+    "transformers options on a seqrl model": (lambda w, d: evaluate(w, d, "--return-scale", "1000"),
+                                              "--return-scale apply only to models saved by transformers"),
+    "transformers model as a pickle": (lambda w, d: evaluate(w, d, model=(lambda p: (
+        (p / "model.safetensors").rename(p / "pytorch_model.bin"), p)[1])(transformers_model(d))),
+        "pytorch_model.bin, a pickle"),
+    "export a banded DT": (lambda w, d: (["export", "hf", banded_model(w, d), d / OUT], d / OUT), "attention-band"),
+    "export over an existing directory": (lambda w, d: (["export", "hf", copy_model(w, d), w["data"]], None),
+                                          "already exists"),
+    "data push of a missing source": (lambda w, d: (["data", "push", d / "no.hdf5", "--repo-id", "u/d", "--dry-run",
+                                                     d / OUT], d / OUT), "does not exist"),
+    "minari export without final observations": (lambda w, d: (["data", "export", write_hdf5(d / "hopper.hdf5"),
+                                                                "--format", "minari", "--dataset-id",
+                                                                "seqrltest/a/b-v0"], None), "no final observation"),
+    "minari id not downloaded": (lambda w, d: data_info("seqrltest/none/nothing-v0"), "is not downloaded here"),
     # ---- sweep
     "sweep without targets": (lambda w, d: sweep(w, d), "exactly one of --targets or --target-range"),
     "sweep range of one": (lambda w, d: sweep(w, d, "--target-range", "0", "1", "1"), "integer >= 2"),
