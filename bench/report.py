@@ -216,6 +216,29 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
     return out
 
 
+def tt_train_section(tt: dict) -> list[str]:
+    out = [f"`{display_command(tt['command'])}` ({fmt_machine(tt['machine'])}, one thread, each configuration in "
+           "its own process, the mean of its timed steps after a warm-up step; GFLOP/s against the 256x256 GEMM "
+           "measured in the same process):", "",
+           "| env dims | attention dropout | precision | s / step | GFLOP / step | GFLOP/s | share of GEMM "
+           "| peak RSS MB |", "|---|---|---|---|---|---|---|---|"]
+    for r in tt["rows"]:
+        out.append(f"| {r['env']} | {r['attn_dropout']:g} | {'bf16' if r['bf16'] else 'fp32'} | "
+                   f"{r['seconds_per_step']:.1f} | {r['gflop_per_step']:.0f} | {r['gflops']:.1f} | "
+                   f"{100 * r['share_of_gemm']:.0f}% (GEMM {r['gemm_256_gflops']:.0f}) | {r['peak_rss_mb']:.0f} |")
+    return out + ["", "The paper's TT config: 4 layers, 4 heads, embed 128, 100 bins, 10-transition sequences, "
+                  "batch 256.", ""]
+
+
+def kill_section(k: dict) -> list[str]:
+    kinds = ", ".join(f"{v} {name}" for name, v in k["leftover_kinds"].items())
+    return [f"`{display_command(k['command'])}` ({fmt_machine(k['machine'])}): {k['identical']}/{k['total']} runs "
+            f"killed with SIGKILL ({k['kills']} kills, every third trial twice; {k['steps']} steps, a checkpoint "
+            "every step) "
+            "and resumed ended with the uninterrupted run's weights, optimizer state, RNG and scheduler bit "
+            f"for bit, with no incomplete visible step-N. Kills that left a hidden leftover: {kinds}.", ""]
+
+
 def summary_table(q: dict) -> list[str]:
     """One row per dataset, one column per head: the (steps) cell with the most seeds, then the most steps."""
     rows = q["rows"]
@@ -255,6 +278,12 @@ def main() -> None:
     plan = load("plan_throughput")
     if plan:
         lines += plan_section(plan)
+    tt = load("tt_train_throughput")
+    if tt:
+        lines += ["### Trajectory Transformer training", "", *tt_train_section(tt)]
+    kills = load("kill_resume")
+    if kills:
+        lines += ["### Killed and resumed", "", *kill_section(kills)]
     replace_block(ROOT / "docs" / "results.md", START, END, lines)
     if q:
         replace_block(ROOT / "README.md", SUMMARY_START, SUMMARY_END, summary_table(q))
