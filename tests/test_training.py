@@ -189,6 +189,12 @@ def test_bad_options(synthetic, tmp_path, kw, message):
     assert not (tmp_path / "x").exists()
 
 
+def test_warmup_longer_than_training_is_warned(synthetic, tmp_path, capsys):
+    fit(cfg(tmp_path / "run", steps=4, warmup_steps=8), TINY_DT, synthetic)
+    assert "warning: --warmup-steps 8 exceeds --steps 4: the learning rate never reaches --lr (it ends at 50.00%" \
+        in capsys.readouterr().err
+
+
 def test_lr_schedule():
     c = TrainConfig(warmup_steps=10, steps=110, schedule="cosine")
     assert lr_factor(0, c) == pytest.approx(0.1) and lr_factor(9, c) == pytest.approx(1.0)
