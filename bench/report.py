@@ -227,7 +227,8 @@ def tt_train_section(tt: dict) -> list[str]:
                    f"{r['seconds_per_step']:.1f} | {r['gflop_per_step']:.0f} | {r['gflops']:.1f} | "
                    f"{100 * r['share_of_gemm']:.0f}% (GEMM {r['gemm_256_gflops']:.0f}) | {r['peak_rss_mb']:.0f} |")
     return out + ["", "The paper's TT config: 4 layers, 4 heads, embed 128, 100 bins, 10-transition sequences, "
-                  "batch 256.", ""]
+                  "batch 256. A GEMM rate that differs between rows is the machine's load during that run (other "
+                  "benches shared the cores); each row's share is against its own.", ""]
 
 
 def kill_section(k: dict) -> list[str]:
