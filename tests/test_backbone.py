@@ -106,7 +106,7 @@ def test_training_forward_drops_and_repeats():
 
 @pytest.mark.parametrize("batch", [1, 7])
 def test_dropped_attention_equals_the_plain_expression(batch, monkeypatch):
-    """Same values (bitwise) and gradients as softmax(mask(q k^T s)) with `dropout` @ v, also split in chunks."""
+    """The values and gradients (bitwise) of softmax(mask(q k^T s)) with `dropout` @ v, also split in chunks."""
     import seqrl.models.backbone as backbone
     from seqrl.models.backbone import DroppedAttention
 
@@ -128,7 +128,7 @@ def test_dropped_attention_equals_the_plain_expression(batch, monkeypatch):
     ours.backward(grad)
     assert torch.equal(ours, plain)
     for w, x in zip(want, (q, k, v)):
-        torch.testing.assert_close(x.grad, w, rtol=1e-5, atol=1e-6)
+        assert torch.equal(x.grad, w)
     after_ours = torch.get_rng_state()
     torch.manual_seed(3)
     dropout(weights, 0.1, True)

@@ -62,11 +62,12 @@ def dropout_keep(shape: torch.Size, p: float, device: torch.device) -> torch.Ten
 
 
 class DroppedAttention(torch.autograd.Function):
-    """softmax(mask(q k^T * scale)) with dropout (`dropout`'s bits and rate), @ v: the same values as the
-    plain expression, without keeping [B, heads, Lq, Lk] float tensors for the backward pass.
+    """softmax(mask(q k^T * scale)) with dropout (`dropout`'s bits and rate), @ v: the values and gradients of
+    the plain expression, without keeping [B, heads, Lq, Lk] float tensors for the backward pass.
 
-    The forward and backward passes run a few batch rows at a time (ATTENTION_CHUNK_BYTES); the backward
-    recomputes the softmax from q and k, and keeps only the dropout's keep mask (one byte per weight).
+    Both passes run a few batch rows at a time (ATTENTION_CHUNK_BYTES). The backward recomputes each chunk's
+    forward under autograd and differentiates it, so its gradients are the plain expression's, bit for bit;
+    between the passes only the dropout's keep mask (one byte per weight) is kept.
     q: [B, heads, Lq, hd]; k, v: [B, heads, Lk, hd]; allowed: [B, 1, Lq, Lk] bool.  -> [B, heads, Lq, hd]
     """
 
@@ -75,37 +76,31 @@ class DroppedAttention(torch.autograd.Function):
         b, heads, lq, _ = q.shape
         keep = dropout_keep(torch.Size((b, heads, lq, k.shape[2])), p, q.device)
         inv = 65536 / (65536 - round(p * 65536))
-        blocked = ~allowed
         out = torch.empty_like(q)
-        zero = torch.zeros((), dtype=q.dtype, device=q.device)
         for rows in DroppedAttention.chunks(q, k):
-            weights = DroppedAttention.weights(q[rows], k[rows], blocked[rows], scale)
-            torch.matmul(torch.where(keep[rows], weights.mul_(inv), zero), v[rows], out=out[rows])
-        ctx.save_for_backward(q, k, v, blocked, keep)
+            out[rows] = DroppedAttention.attend(q[rows], k[rows], v[rows], allowed[rows], keep[rows], inv, scale)
+        ctx.save_for_backward(q, k, v, allowed, keep)
         ctx.scale, ctx.inv = scale, inv
         return out
 
     @staticmethod
     def backward(ctx, grad):
-        q, k, v, blocked, keep = ctx.saved_tensors
-        grad = grad.contiguous()
+        q, k, v, allowed, keep = ctx.saved_tensors
         dq, dk, dv = torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
-        zero = torch.zeros((), dtype=q.dtype, device=q.device)
         for rows in DroppedAttention.chunks(q, k):
-            weights = DroppedAttention.weights(q[rows], k[rows], blocked[rows], ctx.scale)
-            kept = keep[rows]
-            g = grad[rows]
-            torch.matmul(torch.where(kept, weights * ctx.inv, zero).transpose(-1, -2), g, out=dv[rows])
-            ds = torch.where(kept, torch.matmul(g, v[rows].transpose(-1, -2)).mul_(ctx.inv), zero)
-            ds.sub_((ds * weights).sum(-1, keepdim=True)).mul_(weights)  # softmax's backward
-            torch.matmul(ds, k[rows], out=dq[rows]).mul_(ctx.scale)
-            torch.matmul(ds.transpose(-1, -2), q[rows], out=dk[rows]).mul_(ctx.scale)
+            with torch.enable_grad():
+                qc, kc, vc = (x[rows].detach().requires_grad_() for x in (q, k, v))
+                out = DroppedAttention.attend(qc, kc, vc, allowed[rows], keep[rows], ctx.inv, ctx.scale)
+                dq[rows], dk[rows], dv[rows] = torch.autograd.grad(out, (qc, kc, vc), grad[rows])
         return dq, dk, dv, None, None, None
 
     @staticmethod
-    def weights(q: torch.Tensor, k: torch.Tensor, blocked: torch.Tensor, scale: float) -> torch.Tensor:
-        scores = torch.matmul(q, k.transpose(-1, -2)).mul_(scale)
-        return scores.masked_fill_(blocked, torch.finfo(scores.dtype).min).softmax(-1)
+    def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, allowed: torch.Tensor, keep: torch.Tensor,
+               inv: float, scale: float) -> torch.Tensor:
+        """The plain expression on a chunk, with `dropout`'s arithmetic (weights * keep-as-float * 1/(1-p))."""
+        scores = (q @ k.transpose(-1, -2)) * scale
+        weights = scores.masked_fill(~allowed, torch.finfo(scores.dtype).min).softmax(-1)
+        return (weights * keep.to(weights.dtype).mul_(inv)) @ v
 
     @staticmethod
     def chunks(q: torch.Tensor, k: torch.Tensor) -> list[slice]:
