@@ -156,10 +156,11 @@ def test_refuses_to_overwrite_a_run_and_checks_resume_options(synthetic, tmp_pat
 
     with pytest.raises(SeqrlError, match="--dropout 0.1 -> 0.2"):
         fit(cfg(out, steps=6, resume=True), dataclasses.replace(TINY_DT, dropout=0.2), synthetic)
-    cosine = tmp_path / "cosine"
-    fit(cfg(cosine, steps=3, schedule="cosine"), TINY_DT, synthetic)
-    with pytest.raises(SeqrlError, match="--steps 3 -> 6"):
-        fit(cfg(cosine, steps=6, schedule="cosine", resume=True), TINY_DT, synthetic)
+    for schedule in ("cosine", "linear"):  # both decay toward --steps: a new --steps would change the past
+        decaying = tmp_path / schedule
+        fit(cfg(decaying, steps=3, schedule=schedule), TINY_DT, synthetic)
+        with pytest.raises(SeqrlError, match="--steps 3 -> 6"):
+            fit(cfg(decaying, steps=6, schedule=schedule, resume=True), TINY_DT, synthetic)
 
 
 def test_resumes_a_checkpoint_written_before_a_model_option_existed(synthetic, tmp_path):

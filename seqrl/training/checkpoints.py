@@ -35,7 +35,7 @@ STATE_FILE = "state.json"
 RAW_WEIGHTS = "raw.safetensors"  # with --ema: the weights training continues from (model.safetensors: the average)
 TMP_PREFIX, OLD_PREFIX = ".tmp-step-", ".old-step-"
 FINGERPRINT_BYTES = 1 << 20  # a local dataset's fingerprint hashes its files' sizes and first MiB
-# options a resumed run may change (--steps only with a constant schedule: cosine decays toward --steps)
+# options a resumed run may change (--steps only with a constant schedule: cosine and linear decay toward --steps)
 RESUME_MAY_DIFFER = {"out", "steps", "resume", "eval_every", "eval_episodes", "eval_target", "log_every", "log_with",
                      "checkpoint_every", "keep_checkpoints", "threads", "project", "run_name"}
 
@@ -186,7 +186,7 @@ def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, sc
     saved = {**state["training"], **saved_model}
     model_dict = dataclasses.asdict(model_cfg)
     current = {**training_dict, **(json.loads(json.dumps(model_dict)) if "model" in state else {})}
-    may_differ = RESUME_MAY_DIFFER - ({"steps"} if training_dict["schedule"] == "cosine" else set())
+    may_differ = RESUME_MAY_DIFFER - ({"steps"} if training_dict["schedule"] != "constant" else set())
     changed = [k for k in current if k not in may_differ and saved.get(k) != current[k]
                and not (k == "dataset" and same_source(saved.get(k), current[k]))]
     if changed:
