@@ -9,7 +9,6 @@ when the next run starts. A checkpoint is also a model directory (`seqrl eval OU
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import hashlib
 import json
@@ -25,7 +24,7 @@ from seqrl.data.windows import WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.files import load_tensors, read_json_object
 from seqrl.hub import SAVE_PREFIX, WEIGHTS_NAME, save_pretrained, write_model_files
-from seqrl.training.optim import EMA
+from seqrl.training.optim import EMA, evaluated_weights
 
 CHECKPOINT_DIR = "checkpoints"
 OPTIMIZER_TENSORS = "optimizer.safetensors"
@@ -130,10 +129,11 @@ def _rng_state(sampler: WindowSampler) -> dict[str, torch.Tensor]:
 
 def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimizer: Any, scheduler: Any,
                     sampler: WindowSampler, training_dict: dict[str, Any], keep: int,
-                    model_dict: dict[str, Any], ema: Optional[EMA] = None) -> Path:
+                    model_dict: dict[str, Any], ema: Optional[EMA] = None,
+                    fingerprint: Optional[str] = None) -> Path:
     """Write OUT/checkpoints/step-N atomically (temporary directory, then rename); keep the newest `keep`.
     With an EMA, model.safetensors holds the averaged weights (the model to evaluate) and raw.safetensors
-    the ones training continues from."""
+    the ones training continues from. fingerprint: the dataset's (`dataset_fingerprint`), checked on resume."""
     root = out / CHECKPOINT_DIR
     final = root / f"step-{step}"
     tmp = root / f"{TMP_PREFIX}{step}"
@@ -148,14 +148,14 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
         if ema is not None:
             save_file({k: v.detach().cpu().contiguous() for k, v in unwrapped.state_dict().items()},
                       str(tmp / RAW_WEIGHTS))
-        with ema.applied(unwrapped) if ema is not None else contextlib.nullcontext(unwrapped) as evaluated:
+        with evaluated_weights(unwrapped, ema) as evaluated:
             write_model_files(evaluated, tmp, {**training_dict, "trained_steps": step})
         tensors, settings = optimizer_files(optimizer.state_dict())
         save_file(tensors, str(tmp / OPTIMIZER_TENSORS))
         (tmp / OPTIMIZER_SETTINGS).write_text(json.dumps(settings))
         state = {"step": step, "scheduler": scheduler.state_dict(), "training": training_dict,
                  "model": model_dict, "num_processes": accelerator.num_processes,
-                 "dataset_fingerprint": dataset_fingerprint(training_dict["dataset"])}
+                 "dataset_fingerprint": fingerprint}
         if accelerator.scaler is not None:
             state["scaler"] = accelerator.scaler.state_dict()
         (tmp / STATE_FILE).write_text(json.dumps(state))
@@ -164,8 +164,7 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
         if final.exists():
             remove_checkpoint(final)
         os.replace(tmp, final)
-        unwrapped = accelerator.unwrap_model(model)
-        with ema.applied(unwrapped) if ema is not None else contextlib.nullcontext(unwrapped) as evaluated:
+        with evaluated_weights(accelerator.unwrap_model(model), ema) as evaluated:
             save_pretrained(evaluated, out, {**training_dict, "trained_steps": step})
         for old in checkpoints(out)[:-keep]:
             remove_checkpoint(old)
@@ -175,8 +174,9 @@ def save_checkpoint(out: Path, step: int, accelerator: Any, model: Any, optimize
 
 def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, scheduler: Any,
                     sampler: WindowSampler, training_dict: dict[str, Any], model_cfg: Any,
-                    ema: Optional[EMA] = None) -> int:
-    """Restore everything saved by save_checkpoint; returns the step to continue from.
+                    ema: Optional[EMA] = None, fingerprint: Optional[str] = None) -> int:
+    """Restore everything saved by save_checkpoint; returns the step to continue from. fingerprint: the
+    dataset's now, refused when it differs from the checkpoint's.
 
     A model option the checkpoint does not record (added to seqrl after it was written) counts as its default.
     """
@@ -193,8 +193,8 @@ def load_checkpoint(path: Path, accelerator: Any, model: Any, optimizer: Any, sc
         raise SeqrlError("--resume with different options than the checkpoint: "
                          + ", ".join(f"--{k.replace('_', '-')} {saved.get(k)!r} -> {current[k]!r}"
                                      for k in changed))
-    fingerprint = state.get("dataset_fingerprint")
-    if fingerprint is not None and dataset_fingerprint(training_dict["dataset"]) not in (None, fingerprint):
+    saved_fingerprint = state.get("dataset_fingerprint")
+    if None not in (saved_fingerprint, fingerprint) and saved_fingerprint != fingerprint:
         raise SeqrlError(f"--resume: the data at {training_dict['dataset']} differs from the data {path.name} was "
                          "trained on (its files changed); pass the original data or a new --out")
     if state["num_processes"] != accelerator.num_processes:

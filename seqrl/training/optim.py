@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from typing import Any, Iterator
+from typing import Any, Iterator, Optional
 
 import torch
 
@@ -58,3 +58,8 @@ class EMA:
             with torch.no_grad():
                 for name, p in model.named_parameters():
                     p.copy_(raw[name])
+
+
+def evaluated_weights(model: torch.nn.Module, ema: Optional[EMA]) -> contextlib.AbstractContextManager:
+    """The model as it is evaluated and saved: with the EMA's weights in place while inside, if there is one."""
+    return ema.applied(model) if ema is not None else contextlib.nullcontext(model)

@@ -7,7 +7,6 @@ evaluate and checkpoint.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import importlib.util
 import json
@@ -33,12 +32,18 @@ from seqrl.evaluation.evaluate import evaluate
 from seqrl.files import write_atomic
 from seqrl.heads import get_head
 from seqrl.hub import save_pretrained
-from seqrl.training.checkpoints import CHECKPOINT_DIR, checkpoints, clean_leftovers, load_checkpoint, save_checkpoint
-from seqrl.training.optim import EMA, lr_factor, param_groups
+from seqrl.training.checkpoints import (
+    CHECKPOINT_DIR,
+    checkpoints,
+    clean_leftovers,
+    dataset_fingerprint,
+    load_checkpoint,
+    save_checkpoint,
+)
+from seqrl.training.optim import EMA, evaluated_weights, lr_factor, param_groups
 
 METRICS_FILE = "metrics.jsonl"
-TRACKERS = ("none", "wandb", "tensorboard")
-TRACKER_PACKAGES = {"wandb": "wandb", "tensorboard": "tensorboard"}
+TRACKERS = ("none", "wandb", "tensorboard")  # each tracker is the package of its name
 SAMPLER_SEED_STRIDE = 7919  # sampler seed = seed * stride + process index: one stream per (seed, process)
 PERIODIC_EVAL_SEED = 10_000  # periodic evaluations reset episode i with this + i, apart from `seqrl eval`'s seeds
 VAL_SEED_OFFSET = 104_729  # held-out episodes and their windows are drawn with seed + this, apart from training's
@@ -92,9 +97,8 @@ def check_train_config(cfg: TrainConfig) -> None:
         raise SeqrlError(f"--val-fraction must lie in [0, 1); got {cfg.val_fraction}")
     check_choice(cfg.mixed_precision, ("no", "bf16", "fp16"), "--mixed-precision")
     check_choice(cfg.log_with, TRACKERS, "--log-with")
-    if cfg.log_with != "none" and importlib.util.find_spec(TRACKER_PACKAGES[cfg.log_with]) is None:
-        raise SeqrlError(f"--log-with {cfg.log_with} needs the {TRACKER_PACKAGES[cfg.log_with]} package: "
-                         f"pip install {TRACKER_PACKAGES[cfg.log_with]}")
+    if cfg.log_with != "none" and importlib.util.find_spec(cfg.log_with) is None:
+        raise SeqrlError(f"--log-with {cfg.log_with} needs the {cfg.log_with} package: pip install {cfg.log_with}")
     check_choice(cfg.window_anchor, ("end", "start"), "--window-anchor")
     if not 0 <= cfg.betas[0] < 1 or not 0 <= cfg.betas[1] < 1:
         raise SeqrlError(f"--betas must lie in [0, 1); got {cfg.betas}")
@@ -131,11 +135,11 @@ class Run:
     training_dict: dict[str, Any]  # the resolved TrainConfig as saved in config.json and checkpoints
     ema: Optional[EMA] = None  # --ema: the average that is evaluated and saved
     val_batches: list = field(default_factory=list)  # --val-fraction: fixed batches of held-out windows
+    fingerprint: Optional[str] = None  # the dataset's, written into every checkpoint (None: not a local path)
 
     def evaluated(self) -> Any:
         """The unwrapped model as evaluated and saved: with the EMA's weights in place, if there is one."""
-        model = self.accelerator.unwrap_model(self.model)
-        return self.ema.applied(model) if self.ema is not None else contextlib.nullcontext(model)
+        return evaluated_weights(self.accelerator.unwrap_model(self.model), self.ema)
 
     @property
     def main(self) -> bool:
@@ -202,7 +206,7 @@ def setup(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> 
                             weights=top_percent_weights(data, cfg.top_percent),
                             hindsight_goals=needs.hindsight_goals, anchor=cfg.window_anchor)
     run = Run(cfg, model_cfg, spec, out, accelerator, model, optimizer, scheduler, sampler,
-              to_jsonable(replace(cfg, resume=False)))
+              to_jsonable(replace(cfg, resume=False)), fingerprint=dataset_fingerprint(cfg.dataset))
     if cfg.ema:
         run.ema = EMA(accelerator.unwrap_model(model), cfg.ema)
     if held_out is not None:
@@ -214,7 +218,7 @@ def setup(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> 
     start = 0
     if cfg.resume and existing:
         start = load_checkpoint(existing[-1], accelerator, model, optimizer, scheduler, sampler, run.training_dict,
-                                model_cfg, run.ema)
+                                model_cfg, run.ema, run.fingerprint)
         if run.main:
             print(f"resumed from {existing[-1]} (step {start})")
     elif cfg.resume and run.main:
@@ -338,7 +342,8 @@ def fit(cfg: TrainConfig, model_cfg: Any, data: Optional[Episodes] = None) -> Pa
             periodic_eval(run, done, bar)
         if done % cfg.checkpoint_every == 0 or done == cfg.steps:
             save_checkpoint(run.out, done, run.accelerator, run.model, run.optimizer, run.scheduler, run.sampler,
-                            run.training_dict, cfg.keep_checkpoints, dataclasses.asdict(model_cfg), run.ema)
+                            run.training_dict, cfg.keep_checkpoints, dataclasses.asdict(model_cfg), run.ema,
+                            run.fingerprint)
     bar.close()
     if run.main:
         with run.evaluated() as evaluated:
