@@ -29,8 +29,8 @@ WEIGHTS_NAME = "model.safetensors"
 PICKLED_WEIGHTS = "pytorch_model.bin"
 NORMALIZATION_NAME = "seqrl_normalization.json"  # beside an exported transformers model: what its config lacks
 TRANSFORMERS_OPTIONS = ("dataset", "state_mean", "state_std", "return_scale", "context_len")
-EVALS_DIR = "evals"
-REPLAY_NAME = "replay.mp4"  # MODEL/evals/NAME.json: one file per `seqrl eval --save-eval NAME`
+EVALS_DIR = "evals"  # MODEL/evals/NAME.json: one file per `seqrl eval --save-eval NAME`
+REPLAY_NAME = "replay.mp4"  # the video `seqrl push --video` uploads
 SAVE_PREFIX = ".save-"  # save_pretrained's temporary directory inside the model directory
 
 
@@ -170,9 +170,9 @@ def _vector(path: str, n: int, option: str) -> list[float]:
     """n numbers from a JSON list file or a whitespace-separated text file."""
     import numpy as np
 
-    text = Path(path).read_text() if Path(path).is_file() else None
-    if text is None:
+    if not Path(path).is_file():
         raise SeqrlError(f"{option} {path} does not exist")
+    text = Path(path).read_text()
     try:
         values = json.loads(text) if text.lstrip().startswith("[") else [float(x) for x in text.split()]
     except ValueError as e:
@@ -312,7 +312,7 @@ def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = 
     """Upload config, weights, one saved evaluation (`eval_name`, default: the newest), a replay video (if
     given) and a generated card as one commit; returns the files sent. dry_run: write exactly those files
     into that new directory instead (no network)."""
-    from huggingface_hub import CommitOperationAdd, HfApi
+    from huggingface_hub import CommitOperationAdd
 
     directory = resolve_model_dir(model_dir)
     config = read_json_object(directory / CONFIG_NAME)
@@ -330,16 +330,25 @@ def push_to_hub(model_dir: str, repo_id: str, private: bool = False, api: Any = 
                                       path_or_fileobj=str(results_path)))
     if video is not None:
         ops.append(CommitOperationAdd(path_in_repo=REPLAY_NAME, path_or_fileobj=str(video)))
+    return commit(ops, repo_id, "model", private, dry_run, api)
+
+
+def commit(ops: list[Any], repo_id: str, repo_type: str, private: bool, dry_run: Optional[str],
+           api: Any = None) -> list[str]:
+    """Send `ops` to a Hub repo as one commit (creating the repo), or with dry_run write exactly those files
+    into that new directory instead; -> the paths in the repo."""
+    from huggingface_hub import HfApi
+
     if dry_run is not None:
         write_dry_run(Path(dry_run), ops)
         return [op.path_in_repo for op in ops]
     api = api or HfApi()
     try:
-        api.create_repo(repo_id, exist_ok=True, private=private)
-        api.create_commit(repo_id, operations=ops, commit_message="Upload seqrl model")
+        api.create_repo(repo_id, repo_type=repo_type, exist_ok=True, private=private)
+        api.create_commit(repo_id, repo_type=repo_type, operations=ops, commit_message=f"Upload seqrl {repo_type}")
     except Exception as e:  # network or auth failures
         reason = str(e).splitlines()[0] if str(e) else ""
-        raise SeqrlError(f"push to {repo_id!r} failed: {type(e).__name__}: {reason}") from None
+        raise SeqrlError(f"push to {repo_type} {repo_id!r} failed: {type(e).__name__}: {reason}") from None
     return [op.path_in_repo for op in ops]
 
 
@@ -366,21 +375,11 @@ def push_dataset(source: str, repo_id: str, private: bool = False, dry_run: Opti
                  api: Any = None) -> list[str]:
     """Upload a dataset (any source seqrl reads) as a Hub dataset repo in seqrl's layout, with a card;
     dry_run: write those files into that new directory instead. -> the files."""
-    from huggingface_hub import CommitOperationAdd, HfApi
+    from huggingface_hub import CommitOperationAdd
 
     from seqrl.data.importers import load_source
     from seqrl.data.sharing import hub_layout_files
 
     files = hub_layout_files(load_source(source), repo_id)
-    ops = [CommitOperationAdd(path_in_repo=k, path_or_fileobj=v) for k, v in files.items()]
-    if dry_run is not None:
-        write_dry_run(Path(dry_run), ops)
-        return list(files)
-    api = api or HfApi()
-    try:
-        api.create_repo(repo_id, repo_type="dataset", exist_ok=True, private=private)
-        api.create_commit(repo_id, repo_type="dataset", operations=ops, commit_message="Upload seqrl dataset")
-    except Exception as e:  # network or auth failures
-        reason = str(e).splitlines()[0] if str(e) else ""
-        raise SeqrlError(f"push to dataset {repo_id!r} failed: {type(e).__name__}: {reason}") from None
-    return list(files)
+    return commit([CommitOperationAdd(path_in_repo=k, path_or_fileobj=v) for k, v in files.items()], repo_id,
+                  "dataset", private, dry_run, api)

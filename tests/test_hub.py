@@ -17,10 +17,12 @@ class FakeApi:
     def __init__(self):
         self.calls = []
 
-    def create_repo(self, repo_id, exist_ok, private):
+    def create_repo(self, repo_id, repo_type, exist_ok, private):
+        assert repo_type == "model"
         self.calls.append(("create_repo", repo_id))
 
-    def create_commit(self, repo_id, operations, commit_message):
+    def create_commit(self, repo_id, repo_type, operations, commit_message):
+        assert repo_type == "model"
         self.calls.append(("create_commit", repo_id, operations))
 
 
