@@ -123,17 +123,8 @@ class Episodes:
         except Exception as e:  # a missing, cut-off or garbage Arrow file: pyarrow, datasets and OS errors
             raise SeqrlError(f"{path / 'episodes'} is missing or corrupt (not a readable Arrow dataset: "
                              f"{type(e).__name__})") from None
-        names = FIELDS + tuple(k for k in (*GOAL_FIELDS, "returns_to_go", FINAL_OBSERVATION) if k in ds.column_names)
-        cols = {k: ds[k] for k in names}
-        dtypes = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool,
-                  "achieved_goal": np.float32, "desired_goal": np.float32, "returns_to_go": np.float32,
-                  FINAL_OBSERVATION: np.float32}
-        episodes = []
-        for i in range(len(ds)):
-            ep = {k: np.asarray(cols[k][i], dtype=dtypes.get(k)) for k in names}
-            if ep["actions"].dtype.kind == "f":
-                ep["actions"] = ep["actions"].astype(np.float32)
-            episodes.append(ep)
+        cols = {k: ds[k] for k in stored_fields(ds.column_names)}
+        episodes = [episode_arrays({k: v[i] for k, v in cols.items()}) for i in range(len(ds))]
         return cls(episodes, read_json_object(path / METADATA_FILE))
 
     def summary(self) -> dict[str, Any]:
@@ -154,6 +145,25 @@ class Episodes:
             for k in ("min", "mean", "max"):
                 out[f"normalized_{k}"] = normalized_score(out[f"return_{k}"], lo, hi)
         return out
+
+
+OPTIONAL_FIELDS = (*GOAL_FIELDS, "returns_to_go", FINAL_OBSERVATION)
+FIELD_DTYPES = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool,
+                "achieved_goal": np.float32, "desired_goal": np.float32, "returns_to_go": np.float32,
+                FINAL_OBSERVATION: np.float32}  # actions: float32 if continuous, integers as stored
+
+
+def stored_fields(columns: list[str]) -> tuple[str, ...]:
+    """The schema's fields among a table's column names, in schema order."""
+    return FIELDS + tuple(k for k in OPTIONAL_FIELDS if k in columns)
+
+
+def episode_arrays(row: dict[str, Any]) -> dict[str, np.ndarray]:
+    """One stored episode's fields (arrays or nested lists) as numpy arrays in the schema's dtypes."""
+    ep = {k: np.asarray(v, dtype=FIELD_DTYPES.get(k)) for k, v in row.items()}
+    if ep["actions"].dtype.kind == "f":
+        ep["actions"] = ep["actions"].astype(np.float32)
+    return ep
 
 
 def merge_episodes(parts: list[Episodes]) -> Episodes:

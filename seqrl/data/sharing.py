@@ -14,14 +14,20 @@ from typing import Any
 
 import numpy as np
 
-from seqrl.data.episodes import FIELDS, FINAL_OBSERVATION, GOAL_FIELDS, Episodes, validate
+from seqrl.data.episodes import (
+    FIELDS,
+    FINAL_OBSERVATION,
+    Episodes,
+    episode_arrays,
+    stored_fields,
+    validate,
+)
 from seqrl.data.scores import normalized_score
 from seqrl.errors import SeqrlError
 from seqrl.files import read_json_object
 
 HUB_METADATA = "seqrl_dataset.json"
 HUB_DATA = "data/train-00000-of-00001.parquet"
-OPTIONAL = (*GOAL_FIELDS, "returns_to_go", FINAL_OBSERVATION)
 
 
 def episode_table(data: Episodes) -> Any:
@@ -35,7 +41,7 @@ def episode_table(data: Episodes) -> Any:
             pa.array(flat.reshape(-1)), flat.shape[1])
         return pa.ListArray.from_arrays(pa.array(offsets), values)
 
-    names = [*FIELDS, *(k for k in OPTIONAL if k in data.episodes[0])]
+    names = stored_fields(list(data.episodes[0]))
     return pa.table({k: column([np.asarray(e[k]) for e in data.episodes]) if k != FINAL_OBSERVATION
                      else pa.FixedSizeListArray.from_arrays(pa.array(np.stack([e[k] for e in data.episodes])
                                                                       .reshape(-1)), data.episodes[0][k].shape[0])
@@ -71,14 +77,8 @@ def load_hub_layout(path: Path, source: str) -> Episodes:
     if missing:
         raise SeqrlError(f"{path / HUB_DATA}: missing column(s) {', '.join(missing)}")
     rows = table.to_pydict()
-    dtypes = {"observations": np.float32, "rewards": np.float32, "terminations": bool, "truncations": bool,
-              "actions": None}
-    episodes = []
-    for i in range(table.num_rows):
-        ep = {k: np.asarray(rows[k][i], dtype=dtypes.get(k, np.float32)) for k in table.column_names}
-        if ep["actions"].dtype.kind == "f":
-            ep["actions"] = ep["actions"].astype(np.float32)
-        episodes.append(ep)
+    names = stored_fields(table.column_names)
+    episodes = [episode_arrays({k: rows[k][i] for k in names}) for i in range(table.num_rows)]
     return Episodes(episodes, {**metadata, "source": source})
 
 
