@@ -97,7 +97,7 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
     for path in outputs:
         if path.is_dir():
             raise SeqrlError(f"cannot write {path}: it is a directory")
-    model, env_id, env_kwargs = _rollout_setup(cfg)
+    model, env_id, env_kwargs = _rollout_setup(cfg, [cfg.seed])
     targets = list(cfg.target) + [denormalize(s, model.spec) for s in cfg.target_normalized]
     targets = targets or [model.spec.return_max]
     results = evaluate(model, env_id, targets, episodes=cfg.episodes, num_envs=cfg.num_envs, seed=cfg.seed,
@@ -126,10 +126,10 @@ def check_rollout_counts(episodes: int, num_envs: int, seeds: Sequence[int], thr
                          f"got {max_episode_steps}")
 
 
-def _rollout_setup(cfg: RolloutConfig) -> tuple:
-    """Checks, threads, the model, and its env id and kwargs (the model's own unless --env is given)."""
-    check_rollout_counts(cfg.episodes, cfg.num_envs, list(getattr(cfg, "seeds", [getattr(cfg, "seed", 0)])),
-                         cfg.threads, cfg.max_episode_steps)
+def _rollout_setup(cfg: RolloutConfig, seeds: Sequence[int]) -> tuple:
+    """Checks (`seeds`: the evaluation seeds), threads, the model, and its env id and kwargs (the model's own
+    unless --env is given)."""
+    check_rollout_counts(cfg.episodes, cfg.num_envs, seeds, cfg.threads, cfg.max_episode_steps)
     env_kwargs = parse_json_object(cfg.env_kwargs, "--env-kwargs")
     if cfg.threads:
         import torch
@@ -167,7 +167,7 @@ def cmd_sweep(argv: Sequence[str], prog: str) -> int:
     from seqrl.evaluation.sweep import sweep, write_outputs
     from seqrl.hub import resolve_model_dir
 
-    model, env_id, env_kwargs = _rollout_setup(cfg)
+    model, env_id, env_kwargs = _rollout_setup(cfg, cfg.seeds)
     rows = sweep(model, env_id, targets, list(cfg.seeds), cfg.episodes, cfg.num_envs, env_kwargs,
                  cfg.max_episode_steps, given_options(option_classes, ns), progress=True)
     if PartialState().is_main_process:
