@@ -34,6 +34,9 @@ def gpt2_backbone(embed_dim: int, n_layer: int, n_head: int, dropout: float, act
         hf_logging.set_verbosity(verbosity)
 
 
+DROPOUT_LANES = 65536  # each element's keep/drop is decided by 16 random bits
+
+
 def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """Inverted dropout at rate round(p * 2**16) / 2**16 (within 8e-6 of p), from 16 random bits per element.
 
@@ -43,22 +46,23 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """
     if not training or p == 0:
         return x
-    drop = round(p * 65536)
-    words = torch.empty((x.numel() + 3) // 4, dtype=torch.int64, device=x.device).random_(-2**63, 2**63 - 1)
-    lanes = words.view(torch.int16)[: x.numel()].view(x.shape)  # uniform on [-2**15, 2**15)
-    keep = (lanes >= drop - 32768).to(x.dtype).mul_(65536 / (65536 - drop))
-    return x * keep
-
-
-ATTENTION_CHUNK_BYTES = 4 << 20  # DroppedAttention works on this many bytes of [heads, Lq, Lk] scores at a time
+    return x * dropout_keep(x.shape, p, x.device).to(x.dtype).mul_(dropout_scale(p))
 
 
 def dropout_keep(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
-    """The keep mask `dropout` draws for a tensor of `shape` (bool, same random bits), without applying it."""
+    """The bool keep mask of `dropout` for a tensor of `shape`: the random draws `dropout` makes."""
     numel = int(np.prod(shape))
-    drop = round(p * 65536)
     words = torch.empty((numel + 3) // 4, dtype=torch.int64, device=device).random_(-2**63, 2**63 - 1)
-    return words.view(torch.int16)[:numel].view(shape) >= drop - 32768
+    lanes = words.view(torch.int16)[:numel].view(shape)  # uniform on [-2**15, 2**15)
+    return lanes >= round(p * DROPOUT_LANES) - DROPOUT_LANES // 2
+
+
+def dropout_scale(p: float) -> float:
+    """What `dropout` multiplies a kept element by: 1 / (1 - its quantized rate)."""
+    return DROPOUT_LANES / (DROPOUT_LANES - round(p * DROPOUT_LANES))
+
+
+ATTENTION_CHUNK_BYTES = 4 << 20  # DroppedAttention works on this many bytes of [heads, Lq, Lk] scores at a time
 
 
 class DroppedAttention(torch.autograd.Function):
@@ -75,7 +79,7 @@ class DroppedAttention(torch.autograd.Function):
     def forward(ctx, q, k, v, allowed, p, scale):
         b, heads, lq, _ = q.shape
         keep = dropout_keep(torch.Size((b, heads, lq, k.shape[2])), p, q.device)
-        inv = 65536 / (65536 - round(p * 65536))
+        inv = dropout_scale(p)
         out = torch.empty_like(q)
         for rows in DroppedAttention.chunks(q, k):
             out[rows] = DroppedAttention.attend(q[rows], k[rows], v[rows], allowed[rows], keep[rows], inv, scale)
