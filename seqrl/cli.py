@@ -31,7 +31,7 @@ from seqrl.config import (
     parse_json_object,
 )
 from seqrl.errors import SeqrlError
-from seqrl.files import write_atomic
+from seqrl.files import check_file_target, write_atomic
 
 
 def cmd_train(argv: Sequence[str], prog: str) -> int:
@@ -94,9 +94,8 @@ def cmd_eval(argv: Sequence[str], prog: str) -> int:
         if not cfg.save_eval or "/" in cfg.save_eval or cfg.save_eval.startswith("."):
             raise SeqrlError(f"--save-eval takes a plain name (no '/', not starting with '.'); got {cfg.save_eval!r}")
         outputs.append(Path(cfg.model) / EVALS_DIR / f"{cfg.save_eval}.json")
-    for path in outputs:
-        if path.is_dir():
-            raise SeqrlError(f"cannot write {path}: it is a directory")
+    for path in outputs:  # before the rollout, not after it
+        check_file_target(path)
     model, env_id, env_kwargs = _rollout_setup(cfg, [cfg.seed])
     targets = list(cfg.target) + [denormalize(s, model.spec) for s in cfg.target_normalized]
     targets = targets or [model.spec.return_max]

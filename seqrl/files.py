@@ -45,11 +45,16 @@ def load_tensors(path: Path) -> dict[str, Any]:
                          f"{str(e).splitlines()[0] if str(e) else type(e).__name__})") from None
 
 
+def check_file_target(path: Path) -> None:
+    """A one-line error when `path` cannot become a file because a directory is there."""
+    if Path(path).is_dir():
+        raise SeqrlError(f"cannot write {path}: it is a directory")
+
+
 def write_atomic(path: Path, data: str | bytes) -> None:
     """Replace `path` with `data` atomically; errors name `path`, and no temporary file is left."""
     path = Path(path)
-    if path.is_dir():
-        raise SeqrlError(f"cannot write {path}: it is a directory")
+    check_file_target(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
