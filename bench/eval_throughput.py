@@ -222,7 +222,7 @@ def main() -> None:
         model = from_pretrained(args.model)
     else:
         torch.manual_seed(0)
-        spec = DataSpec(obs_dim=11, act_dim=3, discrete=False, action_low=[-1.0] * 3, action_high=[1.0] * 3,
+        spec = DataSpec(obs_shape=[11], act_dim=3, discrete=False, action_low=[-1.0] * 3, action_high=[1.0] * 3,
                         state_mean=[0.0] * 11, state_std=[1.0] * 11, max_ep_len=1000, env_id=env_id)
         model = DecisionTransformer(DTConfig(), spec).eval()
     spec = model.spec

@@ -377,3 +377,6 @@ def check_backbone(embed_dim: int, n_head: int, dropout: float) -> None:
         raise SeqrlError(f"--embed-dim ({embed_dim}) must be a positive multiple of --n-head ({n_head})")
     if not 0 <= dropout < 1:
         raise SeqrlError(f"--dropout must be in [0, 1); got {dropout}")
+
+
+ENCODERS = ("auto", "linear", "nature_cnn")  # observation encoders (seqrl.models.encoders); auto: by the data

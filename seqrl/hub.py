@@ -158,7 +158,7 @@ def import_transformers(directory: Path, hf_config: dict[str, Any], dataset: Opt
     else:
         mean = _vector(state_mean, obs_dim, "--state-mean") if state_mean else saved["state_mean"]
         std = _vector(state_std, obs_dim, "--state-std") if state_std else saved["state_std"]
-        spec = DataSpec(obs_dim=obs_dim, act_dim=act_dim, discrete=False, state_mean=list(mean),
+        spec = DataSpec(obs_shape=[obs_dim], act_dim=act_dim, discrete=False, state_mean=list(mean),
                         state_std=list(std), env_id=saved.get("env_id"))
     spec = dataclasses.replace(spec, **unit, max_ep_len=int(hf_config["max_ep_len"]), env_id=env or spec.env_id)
     model = DecisionTransformer(dt_config_of(hf_config, int(context_len), float(return_scale)), spec)
@@ -235,6 +235,17 @@ def is_hub_dataset_id(source: str) -> bool:
             and not name.endswith((".hdf5", ".h5", ".parquet")))
 
 
+def observation_line(spec: DataSpec) -> str:
+    """The card's sentence on the model's inputs."""
+    actions = f"{spec.num_actions} discrete actions" if spec.discrete else f"{spec.act_dim} action dimensions"
+    if spec.is_image:
+        frames = f"stacks of {spec.frame_stack} " if spec.frame_stack > 1 else ""
+        return (f"Image observations: {frames}uint8 frames of shape {tuple(spec.obs_shape)}, scaled to [0, 1] and "
+                f"encoded by a convolutional network; {actions}; {spec.longest_episode} steps in the longest episode.")
+    return (f"{spec.obs_dim} observation dimensions and {actions}; the model normalizes states with the data's mean "
+            f"and standard deviation (in its config.json), {spec.longest_episode} steps in the longest episode.")
+
+
 def model_card_text(config: dict[str, Any], eval_results: Optional[list[dict[str, Any]]], repo_id: str,
                     eval_name: Optional[str] = None) -> str:
     """README.md: YAML metadata from huggingface_hub's ModelCardData (library, tags, license, a Hub dataset,
@@ -287,10 +298,7 @@ def model_card_text(config: dict[str, Any], eval_results: Optional[list[dict[str
     training = {k: v for k, v in config.get("training", {}).items() if k not in ("dataset", "out", "resume")}
     model_opts = config.get("model", {})
     lines += ["## Data", "",
-              f"{data.get('obs_dim')} observation and {data.get('act_dim')} action dimensions"
-              f"{' (discrete)' if data.get('discrete') else ''}; the model normalizes states with the data's mean "
-              f"and standard deviation (in its config.json), {data.get('longest_episode')} steps in the longest "
-              "episode.", "", "## Training", "",
+              observation_line(DataSpec.from_dict(data)), "", "## Training", "",
               "| option | value |", "|---|---|", *[f"| {k} | {v} |" for k, v in {**model_opts, **training}.items()], ""]
     return str(ModelCard(f"---\n{card_data.to_yaml()}\n---\n\n" + "\n".join(lines)))
 

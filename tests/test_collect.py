@@ -13,7 +13,7 @@ def test_reacher_expert_beats_random_and_noise_grades_quality():
     env = make_env("Reacher-v5")
     means = {}
     for spec in ("random", "expert", "expert:0.5"):
-        policy = make_behaviour_policy(spec, "Reacher-v5", env, 0)
+        policy = make_behaviour_policy(spec, "Reacher-v5", [env], 0)
         means[spec] = np.mean(rollout(policy, "Reacher-v5", 8, num_envs=4).returns)
     assert means["expert"] > means["expert:0.5"] > means["random"]
     assert means["expert"] > -8

@@ -213,7 +213,7 @@ CASES: dict[str, tuple[Case, str]] = {
     "hdf5 inf reward": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", rewards=np.full(6, np.inf, np.float32))),
                         "NaN or inf"),
     "hdf5 1-D observations": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", observations=np.zeros(6, np.float32))),
-                              "one flat observation vector per step"),
+                              "seqrl takes a vector [obs_dim] or an image"),
     "hdf5 zero rows": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", n=0, terminals=np.zeros(0, bool))),
                        "a.hdf5"),
     "hdf5 string rewards": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", rewards=np.array([b"x"] * 6))),

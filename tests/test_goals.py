@@ -44,7 +44,7 @@ def test_expert_reaches_goals_that_random_misses():
     env = make_env(ENV)
     rates = {}
     for spec in ("random", "expert"):
-        policy = make_behaviour_policy(spec, ENV, env, 0)
+        policy = make_behaviour_policy(spec, ENV, [env], 0)
         rates[spec] = np.mean(rollout(policy, ENV, 32, num_envs=8).successes)
     assert rates["expert"] == 1.0 and rates["random"] < 0.5
 

@@ -65,7 +65,7 @@ def test_checkpoint_contents_are_pickle_free_and_in_place(synthetic, tmp_path):
     assert {"exp_avg", "exp_avg_sq", "step"} <= set(opt["state"][0]) and opt["param_groups"][0]["betas"] == (0.9, 0.999)
     config = json.loads((out / "config.json").read_text())
     assert config["algo"] == "dt" and config["training"]["steps"] == 6 and config["training"]["trained_steps"] == 6
-    assert config["data"]["obs_dim"] == 3 and len(config["data"]["state_mean"]) == 3
+    assert config["data"]["obs_shape"] == [3] and len(config["data"]["state_mean"]) == 3
     checkpoint = out / "checkpoints" / "step-6"  # also a model directory: `seqrl eval` takes it
     assert json.loads((checkpoint / "config.json").read_text())["training"]["trained_steps"] == 6
     final = from_pretrained(str(checkpoint)).state_dict()

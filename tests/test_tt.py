@@ -198,7 +198,7 @@ class StubTT:
         from seqrl.data.spec import DataSpec
         from seqrl.models.tt import TrajectoryTransformer
 
-        self.spec = DataSpec(obs_dim=1, act_dim=1, discrete=False, action_low=[-1.0], action_high=[1.0])
+        self.spec = DataSpec(obs_shape=[1], act_dim=1, discrete=False, action_low=[-1.0], action_high=[1.0])
         self.transition_dim, self.cfg = 4, TTConfig(num_bins=5, n_layer=1, n_head=1, embed_dim=4)
         self.bin_centres = torch.tensor([[0.0] * 5, [0.0] * 5, [0, 1, 2, 3, 4.0], [0, 0.1, 0.2, 0.3, 0.4]])
         self.attention_mask = lambda q, k, valid: TrajectoryTransformer.attention_mask(self, q, k, valid)

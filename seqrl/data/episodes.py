@@ -1,13 +1,15 @@
 """The episode schema (Minari field names), stored with Hugging Face `datasets`, and its validation.
 
 One row per episode:
-    observations  [T, obs_dim] float32 (one-hot for a Discrete observation space)
+    observations  [T, obs_dim] float32 (one-hot for a Discrete observation space), or [T, *frame] uint8 images
+                  ([H, W], [C, H, W] or [H, W, C]); with `frame_stack` in the metadata, each frame once (the env's
+                  stack of the last frame_stack frames is rebuilt by index)
     actions       [T, act_dim] float32, or [T] int64 for discrete actions
     rewards       [T] float32 (raw)
     terminations  [T] bool  (the MDP ended: no bootstrapping past it)
     truncations   [T] bool  (a time limit cut the episode)
 optionally `returns_to_go` [T] float32 (relabelled targets, e.g. by ESPER; default: computed from
-rewards), `final_observation` [obs_dim] float32 (the observation the last action led to, which Minari keeps
+rewards), `final_observation` [*obs] (the observation the last action led to, which Minari keeps
 as the T+1-th), and, for goal-conditioned envs (dict observations as gymnasium-robotics uses them):
     achieved_goal [T, goal_dim] float32, desired_goal [T, goal_dim] float32
 plus `metadata.json`: env id and kwargs, observation/action spaces, reference returns, source.
@@ -30,7 +32,8 @@ from seqrl.files import read_json_object
 
 FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
 GOAL_FIELDS = ("achieved_goal", "desired_goal")  # optional, both or neither
-FINAL_OBSERVATION = "final_observation"  # optional, in every episode or none: [obs_dim] after the last step
+FINAL_OBSERVATION = "final_observation"  # optional, in every episode or none: one observation after the last step
+IMAGE_DIMS = (2, 3)  # per-step dimensions of an image observation: [H, W], or [C, H, W] / [H, W, C]
 METADATA_FILE = "metadata.json"
 
 
@@ -77,10 +80,10 @@ class Episodes:
         path = Path(path)
         if path.exists():
             raise SeqrlError(f"{path} already exists; choose another --out or remove it")
-        obs_dim = self.episodes[0]["observations"].shape[1]
+        obs = self.episodes[0]["observations"]
         act = self.episodes[0]["actions"]
         features = datasets.Features({
-            "observations": datasets.Array2D(shape=(None, obs_dim), dtype="float32"),
+            "observations": array_feature(obs.shape[1:], "uint8" if obs.dtype == np.uint8 else "float32"),
             "actions": (datasets.Sequence(datasets.Value("int64")) if act.ndim == 1
                         else datasets.Array2D(shape=(None, act.shape[1]), dtype="float32")),
             "rewards": datasets.Sequence(datasets.Value("float32")),
@@ -95,7 +98,9 @@ class Episodes:
             features["returns_to_go"] = datasets.Sequence(datasets.Value("float32"))
         if self.has_final_observations:
             names += (FINAL_OBSERVATION,)
-            features[FINAL_OBSERVATION] = datasets.Sequence(datasets.Value("float32"))
+            final = self.episodes[0][FINAL_OBSERVATION]
+            features[FINAL_OBSERVATION] = (datasets.Sequence(datasets.Value("float32")) if final.ndim == 1
+                                           else array_feature(final.shape[1:], "uint8", final.shape[0]))
         columns = {k: [e[k] for e in self.episodes] for k in names}
         ds = datasets.Dataset.from_dict(columns, features=features)
         datasets.disable_progress_bars()
@@ -153,14 +158,30 @@ FIELD_DTYPES = {"observations": np.float32, "rewards": np.float32, "terminations
                 FINAL_OBSERVATION: np.float32}  # actions: float32 if continuous, integers as stored
 
 
+def observation_array(x: Any) -> np.ndarray:
+    """Stored observations as the schema keeps them: uint8 images as they are, everything else float32."""
+    a = np.asarray(x)
+    return a if a.dtype == np.uint8 and a.ndim > 2 else a.astype(np.float32)
+
+
 def stored_fields(columns: list[str]) -> tuple[str, ...]:
     """The schema's fields among a table's column names, in schema order."""
     return FIELDS + tuple(k for k in OPTIONAL_FIELDS if k in columns)
 
 
+def array_feature(shape: tuple[int, ...], dtype: str, first: Optional[int] = None) -> Any:
+    """The `datasets` feature of an array [first (None: any length), *shape]."""
+    import datasets
+
+    kinds = {1: datasets.Array2D, 2: datasets.Array3D, 3: datasets.Array4D}
+    return kinds[len(shape)](shape=(first, *shape), dtype=dtype)
+
+
 def episode_arrays(row: dict[str, Any]) -> dict[str, np.ndarray]:
-    """One stored episode's fields (arrays or nested lists) as numpy arrays in the schema's dtypes."""
-    ep = {k: np.asarray(v, dtype=FIELD_DTYPES.get(k)) for k, v in row.items()}
+    """One stored episode's fields (arrays or nested lists) as numpy arrays in the schema's dtypes (images
+    stay uint8)."""
+    ep = {k: np.asarray(v) if k in ("observations", FINAL_OBSERVATION) and np.asarray(v).dtype == np.uint8
+          else np.asarray(v, dtype=FIELD_DTYPES.get(k)) for k, v in row.items()}
     if ep["actions"].dtype.kind == "f":
         ep["actions"] = ep["actions"].astype(np.float32)
     return ep
@@ -183,11 +204,24 @@ def merge_episodes(parts: list[Episodes]) -> Episodes:
     return Episodes(episodes, md)
 
 
+def check_observations(episode: int, obs: np.ndarray) -> None:
+    """A vector per step, or a uint8 image of 2 or 3 dimensions per step."""
+    step = obs.shape[1:]
+    if len(step) == 1:
+        return
+    if len(step) not in IMAGE_DIMS:
+        raise SeqrlError(f"episode {episode}: field 'observations' has per-step shape {step}; seqrl takes a vector "
+                         "[obs_dim] or an image [H, W], [C, H, W] or [H, W, C] per step")
+    if obs.dtype != np.uint8:
+        raise SeqrlError(f"episode {episode}: field 'observations' holds images of per-step shape {step} as "
+                         f"{obs.dtype}; image observations must be uint8 frames (0-255)")
+
+
 def validate(data: Episodes, observation_space: Optional[dict] = None, action_space: Optional[dict] = None) -> None:
     """Raise SeqrlError naming the episode and field of the first problem found.
 
     Checks: at least one episode, no empty episodes, all fields present with matching lengths,
-    finite values, one observation/action shape throughout, and agreement with the given spaces
+    finite values, vector or uint8 image observations, one observation/action shape throughout, and agreement with the given spaces
     (JSON descriptions from `seqrl.envs.space_to_json`; default: the dataset's metadata).
     """
     if len(data.episodes) == 0:
@@ -196,9 +230,14 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
     action_space = action_space or data.metadata.get("action_space")
     first = data.episodes[0]
 
+    stack = int(data.metadata.get("frame_stack", 1))
+
     def expected(key: str, space: Optional[dict]) -> tuple[tuple, str]:
         if space and space.get("type") == "Box":
-            return tuple(space["shape"]), f"the env's {key.rstrip('s')} space is {tuple(space['shape'])}"
+            shape = tuple(space["shape"])
+            if key == "observations" and stack > 1:  # one frame of the env's stack per step
+                return shape[1:], f"the env's observation space is {shape}, a stack of {stack} frames stored once each"
+            return shape, f"the env's {key.rstrip('s')} space is {shape}"
         if space and space.get("type") == "Discrete" and key == "observations":
             return (space["n"],), f"observations of a Discrete({space['n']}) space are stored one-hot"
         shape = np.shape(first.get(key))[1:]
@@ -231,12 +270,10 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
                                         or not np.isfinite(ep[FINAL_OBSERVATION]).all()):
             raise SeqrlError(f"episode {i}: field '{FINAL_OBSERVATION}' must be one finite observation of shape "
                              f"{np.shape(ep['observations'])[1:]}; got shape {np.shape(ep[FINAL_OBSERVATION])}")
-        if np.ndim(ep["observations"]) != 2:
-            raise SeqrlError(f"episode {i}: field 'observations' has shape {np.shape(ep['observations'])}; seqrl "
-                             "takes one flat observation vector per step, [T, obs_dim]")
+        check_observations(i, np.asarray(ep["observations"]))
         if np.shape(ep["observations"])[1:] != obs_shape:
-            raise SeqrlError(f"episode {i}: field 'observations' has shape {np.shape(ep['observations'])}, "
-                             f"expected [T, {', '.join(map(str, obs_shape))}]: {obs_why}")
+            raise SeqrlError(f"episode {i}: field 'observations' has per-step shape {np.shape(ep['observations'])[1:]}"
+                             f", expected {obs_shape}: {obs_why}")
         if np.shape(ep["actions"])[1:] != act_shape:
             raise SeqrlError(f"episode {i}: field 'actions' has shape {np.shape(ep['actions'])}, "
                              f"expected [T{''.join(', ' + str(d) for d in act_shape)}]: {act_why}")

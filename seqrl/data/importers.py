@@ -12,7 +12,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from seqrl.data.episodes import METADATA_FILE, Episodes, validate
+from seqrl.data.episodes import METADATA_FILE, Episodes, observation_array, validate
 from seqrl.data.scores import reference_returns
 from seqrl.data.sharing import HUB_DATA, HUB_METADATA, is_hub_layout, load_hub_layout
 from seqrl.errors import SeqrlError
@@ -55,6 +55,16 @@ def complete_metadata(metadata: dict[str, Any], env_id: Optional[str]) -> dict[s
     return md
 
 
+def with_frame_stack(md: dict[str, Any], episodes: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+    """The metadata with `frame_stack` set where the env's observations are stacks [S, *frame] and the data
+    stores one frame per step (stored whole stacks need no restacking)."""
+    space = md.get("observation_space") or {}
+    shape = tuple(space.get("shape", ()))
+    if episodes and len(shape) > 2 and episodes[0]["observations"].shape[1:] == shape[1:]:
+        return {**md, "frame_stack": shape[0]}
+    return md
+
+
 def split_flat(observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminals: np.ndarray,
                timeouts: np.ndarray) -> list[dict[str, np.ndarray]]:
     """Cut flat D4RL-style arrays into episodes at terminals | timeouts.
@@ -76,7 +86,7 @@ def split_flat(observations: np.ndarray, actions: np.ndarray, rewards: np.ndarra
         if not term[-1] and not trunc[-1]:
             trunc[-1] = True
         episodes.append({
-            "observations": np.asarray(observations[s:e], np.float32),
+            "observations": observation_array(observations[s:e]),
             "actions": np.asarray(actions[s:e]),
             "rewards": np.asarray(rewards[s:e], np.float32).ravel(),
             "terminations": term,
@@ -117,11 +127,11 @@ def load_d4rl_hdf5(path: str | Path, env_id: Optional[str] = None) -> Episodes:
         if isinstance(following, h5py.Dataset) and following.shape == f["observations"].shape:
             ends = np.cumsum([len(e["rewards"]) for e in episodes]) - 1
             for ep, last in zip(episodes, np.asarray(following[:])[ends]):
-                ep["final_observation"] = np.asarray(last, np.float32)
+                ep["final_observation"] = observation_array(last[None])[0]
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
     env_id = env_id or attrs.get("env_id") or guess_env_id(path.name)
     md = complete_metadata({"source": str(path), "format": "d4rl-hdf5"}, env_id)
-    return Episodes(episodes, md)
+    return Episodes(episodes, with_frame_stack(md, episodes))
 
 
 def load_hub_dt_table(table: Any, source: str, env_id: Optional[str] = None) -> Episodes:
@@ -144,7 +154,7 @@ def load_hub_dt_table(table: Any, source: str, env_id: Optional[str] = None) -> 
             raise SeqrlError(f"{source}: episode {i}: field 'dones' is set before the last step")
         trunc = np.zeros_like(term)
         trunc[-1] = not term[-1]
-        episodes.append({"observations": np.asarray(row["observations"], np.float32),
+        episodes.append({"observations": observation_array(row["observations"]),
                          "actions": np.asarray(row["actions"], np.float32),
                          "rewards": np.asarray(row["rewards"], np.float32).ravel(),
                          "terminations": term, "truncations": trunc})
@@ -220,7 +230,7 @@ def load_minari(dataset_id: str, env_id: Optional[str] = None) -> Episodes:
     for ep in ds.iterate_episodes():
         t = len(ep.rewards)
         obs = ep.observations
-        record = {"observations": np.asarray((obs["observation"] if goal_env else obs)[:t], np.float32),
+        record = {"observations": observation_array((obs["observation"] if goal_env else obs)[:t]),
                   "actions": np.asarray(ep.actions), "rewards": np.asarray(ep.rewards, np.float32),
                   "terminations": np.asarray(ep.terminations, bool), "truncations": np.asarray(ep.truncations, bool)}
         if goal_env:
@@ -228,7 +238,7 @@ def load_minari(dataset_id: str, env_id: Optional[str] = None) -> Episodes:
             record["desired_goal"] = np.asarray(obs["desired_goal"][:t], np.float32)
         observations = obs["observation"] if goal_env else obs
         if len(observations) == t + 1:
-            record["final_observation"] = np.asarray(observations[t], np.float32)
+            record["final_observation"] = observation_array(observations[t:t + 1])[0]
         episodes.append(record)
     md: dict[str, Any] = {"source": dataset_id, "format": "minari"}
     spec_env = ds.spec.env_spec
@@ -245,7 +255,7 @@ def load_minari(dataset_id: str, env_id: Optional[str] = None) -> Episodes:
     if storage_md.get("ref_min_score") is not None:
         md["ref_min_return"] = float(storage_md["ref_min_score"])
         md["ref_max_return"] = float(storage_md["ref_max_score"])
-    return Episodes(episodes, complete_metadata(md, env_id))
+    return Episodes(episodes, with_frame_stack(complete_metadata(md, env_id), episodes))
 
 
 def load_source(src: str, env_id: Optional[str] = None) -> Episodes:

@@ -21,12 +21,16 @@ MIN_STD = 1e-6  # floor of every standard deviation, so constant dimensions norm
 class DataSpec:
     """Dimensions, action space, normalization statistics and provenance of a training set."""
 
-    obs_dim: int
-    """Length of the (flattened) observation vector."""
+    obs_shape: list[int]
+    """Shape of one stored observation: [obs_dim] for a vector, [H, W], [C, H, W] or [H, W, C] for a uint8
+    image (with frame_stack > 1: one frame; the model sees the last frame_stack frames)."""
     act_dim: int
     """Length of the action vector (1 for discrete actions)."""
     discrete: bool
     """True when actions are integers in [0, num_actions)."""
+    frame_stack: int = 1
+    """Frames per model input: the env stacks this many (gymnasium's FrameStackObservation), the data stores
+    each frame once and the sampler stacks them by index."""
     num_actions: int = 0
     """Number of discrete actions (0 for continuous)."""
     action_low: list[float] = field(default_factory=list)
@@ -34,9 +38,9 @@ class DataSpec:
     action_high: list[float] = field(default_factory=list)
     """Upper bound per action dimension (continuous)."""
     state_mean: list[float] = field(default_factory=list)
-    """Per-dimension mean of observations over all transitions."""
+    """Per-dimension mean of vector observations over all transitions (empty for images: pixels / 255)."""
     state_std: list[float] = field(default_factory=list)
-    """Per-dimension standard deviation of observations (floored at 1e-6)."""
+    """Per-dimension standard deviation of vector observations (floored at 1e-6; empty for images)."""
     max_ep_len: int = 1000
     """Longest episode the timestep embedding covers (env time limit, or the longest in the data)."""
     goal_dim: int = 0
@@ -70,7 +74,12 @@ class DataSpec:
     def from_episodes(cls, data: Episodes, source: str, max_ep_len: Optional[int] = None) -> "DataSpec":
         """The spec of a validated dataset: dimensions, action bounds, state and return statistics."""
         md = data.metadata
-        obs = np.concatenate([e["observations"] for e in data.episodes]).astype(np.float64)
+        obs_shape = list(data.episodes[0]["observations"].shape[1:])
+        if len(obs_shape) == 1:
+            obs = np.concatenate([e["observations"] for e in data.episodes]).astype(np.float64)
+            state_mean, state_std = obs.mean(0).tolist(), np.maximum(obs.std(0), MIN_STD).tolist()
+        else:  # images: uint8 frames the encoder scales to [0, 1]
+            state_mean, state_std = [], []
         act = np.concatenate([e["actions"] for e in data.episodes])
         returns = data.returns
         space = md.get("action_space") or {}
@@ -93,9 +102,9 @@ class DataSpec:
                            "goal_std": np.maximum(goals.std(0), MIN_STD).tolist()}
         rewards = np.concatenate([e["rewards"] for e in data.episodes])
         return cls(**goal_fields,
-                   obs_dim=obs.shape[1], act_dim=act_dim, discrete=data.discrete, num_actions=n, action_low=low,
-                   action_high=high, state_mean=obs.mean(0).tolist(),
-                   state_std=np.maximum(obs.std(0), MIN_STD).tolist(),
+                   obs_shape=obs_shape, frame_stack=int(md.get("frame_stack", 1)), act_dim=act_dim,
+                   discrete=data.discrete, num_actions=n, action_low=low, action_high=high, state_mean=state_mean,
+                   state_std=state_std,
                    max_ep_len=max(max_ep_len or md.get("max_episode_steps") or 0, longest), longest_episode=longest,
                    reward_scale=max(float(np.mean(np.abs(rewards))), MIN_STD),
                    env_id=md.get("env_id"), env_kwargs=md.get("env_kwargs", {}), dataset=source,
@@ -103,12 +112,30 @@ class DataSpec:
                    return_max=float(returns.max()), ref_min_return=md.get("ref_min_return"),
                    ref_max_return=md.get("ref_max_return"))
 
+    @property
+    def is_image(self) -> bool:
+        """True for image observations (a stored observation has 2 or 3 dimensions)."""
+        return len(self.obs_shape) > 1
+
+    @property
+    def obs_dim(self) -> int:
+        """Values in one stored observation (the vector's length)."""
+        return int(np.prod(self.obs_shape))
+
+    @property
+    def input_shape(self) -> tuple[int, ...]:
+        """Shape of one observation as a policy and the model see it: [frame_stack, *frame] when frames are
+        stacked, else obs_shape."""
+        return (self.frame_stack, *self.obs_shape) if self.frame_stack > 1 else tuple(self.obs_shape)
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "DataSpec":
         names = {f.name for f in dataclasses.fields(cls)}
+        if "obs_shape" not in d and "obs_dim" in d:  # written before image observations: a vector
+            d = {**d, "obs_shape": [int(d["obs_dim"])]}
         return cls(**{k: v for k, v in d.items() if k in names})
 
     def mean_std(self) -> tuple[np.ndarray, np.ndarray]:

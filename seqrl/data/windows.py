@@ -7,6 +7,10 @@ paper's code, CORL, the HF blog, and DT's default): the window starts there and 
 end, left-padded. The two weight steps differently: an end-anchored window never holds an episode's last
 steps early in the window, so those steps appear in fewer windows; a start-anchored one does the same to
 the first steps. Sampling is index arithmetic over flat tensors: no per-sample Python.
+
+Image observations stay uint8 (the model scales them per batch). With frame stacking each frame is stored
+once and a step's stack is gathered by index: its last `frame_stack` frames, the episode's first frame
+repeated before the start, which is what gymnasium's FrameStackObservation gives (padding "reset").
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from seqrl.data.targets import flat_discounted_values, flat_returns_to_go, hinds
 class Batch:
     """A batch of K-step windows. attention_mask is 1 where a step is real, 0 on left padding."""
 
-    observations: torch.Tensor  # [B, K, obs_dim] float32, raw (the model normalizes)
+    observations: torch.Tensor  # [B, K, obs_dim] float32 raw (the model normalizes), or [B, K, *input_shape] uint8
     actions: torch.Tensor  # [B, K, act_dim] float32, or [B, K] int64 for discrete actions
     rewards: torch.Tensor  # [B, K] float32, raw
     returns_to_go: torch.Tensor  # [B, K] float32, raw
@@ -55,7 +59,9 @@ class FlatEpisodes:
         self.ends = np.cumsum(lengths)  # [E] exclusive
         self.starts = self.ends - lengths  # [E]
         cat = lambda k: np.concatenate([e[k] for e in eps])  # noqa: E731
-        self.observations = torch.from_numpy(cat("observations").astype(np.float32))  # [N, obs_dim]
+        obs = cat("observations")
+        self.observations = torch.from_numpy(obs if obs.dtype == np.uint8 else obs.astype(np.float32))  # [N, *obs]
+        self.frame_stack = int(data.metadata.get("frame_stack", 1))  # frames per observation a window holds
         actions = cat("actions")
         self.actions = torch.from_numpy(actions.astype(np.int64 if actions.ndim == 1 else np.float32))
         rewards = cat("rewards").astype(np.float64)
@@ -77,6 +83,15 @@ class FlatEpisodes:
     def __len__(self) -> int:
         return len(self.rewards)
 
+    def stacked_observations(self, idx: torch.Tensor) -> torch.Tensor:
+        """Observations at flat indices idx [...]: [..., *obs], or [..., frame_stack, *obs] with frames
+        before the episode start replaced by its first frame."""
+        if self.frame_stack == 1:
+            return self.observations[idx]
+        back = torch.arange(self.frame_stack - 1, -1, -1)  # [S]: S-1 ... 0
+        frames = torch.maximum(idx[..., None] - back, self.episode_start[idx][..., None])  # [..., S]
+        return self.observations[frames]
+
     def windows(self, last: torch.Tensor, context_len: int, first: Optional[torch.Tensor] = None) -> Batch:
         """Windows of `context_len` steps ending at flat indices `last` ([B] int64), left-padded; steps
         before `first` ([B], default: the episode start) count as padding too."""
@@ -86,7 +101,8 @@ class FlatEpisodes:
         valid = idx >= lo[:, None]  # [B, K]
         idx = torch.where(valid, idx, last[:, None])  # padded slots read a real row, then get zeroed
         m = valid.to(torch.float32)
-        obs = self.observations[idx] * m[..., None]
+        obs = self.stacked_observations(idx)
+        obs = obs * valid.view(*valid.shape, *[1] * (obs.ndim - 2)).to(obs.dtype)
         if self.actions.ndim == 1:
             act = self.actions[idx] * valid
         else:

@@ -46,14 +46,15 @@ def observation_space(env: gym.Env) -> gym.Space:
 
 def split_observation(obs: Any, space: Optional[gym.Space] = None
                       ) -> tuple[np.ndarray, Optional[np.ndarray], Optional[np.ndarray]]:
-    """(observation vector, achieved_goal, desired_goal): a goal env's dict split (goals None otherwise),
-    a Discrete observation one-hot encoded over `space.n`."""
+    """(observation, achieved_goal, desired_goal): a goal env's dict split (goals None otherwise), a Discrete
+    observation one-hot encoded over `space.n`, an image kept uint8, a vector as float32."""
     if isinstance(obs, dict):
         return (np.asarray(obs["observation"], np.float32), np.asarray(obs["achieved_goal"], np.float32),
                 np.asarray(obs["desired_goal"], np.float32))
     if isinstance(space, gym.spaces.Discrete):
         return one_hot(int(obs), int(space.n)), None, None
-    return np.asarray(obs, np.float32), None, None
+    obs = np.asarray(obs)
+    return (obs if obs.dtype == np.uint8 and obs.ndim > 1 else obs.astype(np.float32)), None, None
 
 
 def one_hot(index: int, n: int) -> np.ndarray:
@@ -85,6 +86,9 @@ def _register() -> None:
     gym.register("seqrl/Gamble-v0", entry_point="seqrl.envs.tabular:GambleEnv", max_episode_steps=1)
     gym.register("seqrl/Gridworld-v0", entry_point="seqrl.envs.tabular:GridworldEnv", max_episode_steps=100)
     gym.register("seqrl/Stochastic-v0", entry_point="seqrl.envs.stochastic:make_stochastic")
+    from seqrl.envs.pixels import register
+
+    register()
 
 
 _register()

@@ -22,9 +22,13 @@ def env_mismatches(spec: DataSpec, env: Any) -> list[str]:
 
     obs_space, act_space = observation_space(env), env.action_space
     found = []
-    obs_dim = int(obs_space.n) if isinstance(obs_space, gym.spaces.Discrete) else int(np.prod(obs_space.shape))
-    if obs_dim != spec.obs_dim:
-        found.append(f"observations have {obs_dim} values, the model's {spec.obs_dim}")
+    if spec.is_image:
+        if tuple(obs_space.shape) != spec.input_shape:
+            found.append(f"observations have shape {tuple(obs_space.shape)}, the model's {spec.input_shape}")
+    else:
+        obs_dim = int(obs_space.n) if isinstance(obs_space, gym.spaces.Discrete) else int(np.prod(obs_space.shape))
+        if obs_dim != spec.obs_dim:
+            found.append(f"observations have {obs_dim} values, the model's {spec.obs_dim}")
     discrete = isinstance(act_space, gym.spaces.Discrete)
     if discrete != spec.discrete:
         found.append(f"actions are {'discrete' if discrete else 'continuous'}, the model's "

@@ -1,7 +1,8 @@
 """Batched episodes: several envs stepped together, every action from one batched policy call.
 
 Discrete observations reach the policy one-hot encoded; goal envs' dict observations are split into
-the observation vector and the desired goal. Episode i (0-based, per target) is reset with seed + i on
+the observation vector and the desired goal; images reach it as uint8 (frame stacks whole, while a
+recording keeps only each stack's newest frame, which the data pipeline restacks by index). Episode i (0-based, per target) is reset with seed + i on
 whichever env slot runs it, so returns do not depend on the number of envs, and every env runs its share
 of episodes to the end (no bias toward short episodes). Only slots with an unfinished episode are
 stepped and fed to the policy.
@@ -16,6 +17,7 @@ from typing import Any, Optional
 import numpy as np
 
 from seqrl.envs import make_env, split_observation
+from seqrl.envs.pixels import frame_stack_of
 from seqrl.evaluation.progress import Progress
 from seqrl.policies.base import Policy
 
@@ -37,15 +39,16 @@ class RolloutResult:
 class Recorder:
     """Each episode's transitions in the dataset schema (seqrl.data.episodes)."""
 
-    def __init__(self, episodes: int):
+    def __init__(self, episodes: int, frame_stack: int = 1):
         self.traj: list[dict[str, list]] = [{k: [] for k in RECORDED} for _ in range(episodes)]
+        self.frame_stack = frame_stack  # > 1: observations are stacks [frame_stack, *frame]; store the newest
         self.final: list[Optional[np.ndarray]] = [None] * episodes  # the observation after each last step
 
     def add(self, episode: int, obs: tuple, action: np.ndarray, reward: float, terminated: bool,
             truncated: bool) -> None:
         """obs: (observation, achieved_goal, desired_goal) the action was taken in."""
         rec = self.traj[episode]
-        rec["observations"].append(obs[0])
+        rec["observations"].append(obs[0][-1] if self.frame_stack > 1 else obs[0])
         rec["actions"].append(action)
         rec["rewards"].append(reward)
         rec["terminations"].append(terminated)
@@ -56,7 +59,8 @@ class Recorder:
 
     def finish(self, episode: int, obs: tuple) -> None:
         """obs: (observation, achieved_goal, desired_goal) after the episode's last step."""
-        self.final[episode] = np.asarray(obs[0], np.float32)
+        final = obs[0][-1] if self.frame_stack > 1 else obs[0]
+        self.final[episode] = final if final.dtype == np.uint8 else np.asarray(final, np.float32)
 
     def episodes(self) -> list[dict[str, np.ndarray]]:
         out = []
@@ -74,6 +78,7 @@ class EnvSlots:
                  max_episode_steps: Optional[int], render: bool):
         self.envs = [make_env(env_id, env_kwargs, max_episode_steps,
                               render_mode="rgb_array" if render and i == 0 else None) for i in range(num_envs)]
+        self.frame_stack = frame_stack_of(self.envs[0])
         self.episodes, self.seed, self.render = episodes, seed, render
         self.episode_of = np.full(num_envs, -1)  # [num_envs] episode each slot is running (-1: idle)
         self.obs: list = [None] * num_envs  # (observation, achieved_goal, desired_goal) per slot
@@ -115,13 +120,16 @@ class EnvSlots:
 
 def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num_envs: int = 8, seed: int = 0,
             env_kwargs: Optional[dict[str, Any]] = None, max_episode_steps: Optional[int] = None,
-            record: bool = False, render: bool = False, progress: Optional[str] = None) -> RolloutResult:
+            record: bool = False, render: bool = False, progress: Optional[str] = None,
+            envs: Optional[EnvSlots] = None) -> RolloutResult:
     """Run `episodes` episodes commanded with `target`; returns per-episode returns (episode order).
-    progress: a label to report episodes done on stderr under (None: silent)."""
+    progress: a label to report episodes done on stderr under (None: silent). envs: slots made by the caller
+    (for a policy that reads their state, e.g. a scripted expert); default: made here from the arguments."""
     t_start = time.perf_counter()
-    num_envs = max(1, min(num_envs, episodes))
-    envs = EnvSlots(env_id, num_envs, episodes, seed, env_kwargs, max_episode_steps, render)
-    recorder = Recorder(episodes) if record else None
+    envs = envs or EnvSlots(env_id, rollout_envs(num_envs, episodes), episodes, seed, env_kwargs, max_episode_steps,
+                            render)
+    num_envs = len(envs.envs)
+    recorder = Recorder(episodes, envs.frame_stack) if record else None
     returns = np.zeros(episodes)
     lengths = np.zeros(episodes, dtype=np.int64)
     success: Optional[np.ndarray] = None
@@ -164,6 +172,11 @@ def rollout(policy: Policy, env_id: str, episodes: int, target: float = 0.0, num
                          episodes=None if recorder is None else recorder.episodes(), frames=envs.frames,
                          successes=None if success is None else success.tolist(), env_step_seconds=envs.env_seconds,
                          total_seconds=time.perf_counter() - t_start)
+
+
+def rollout_envs(num_envs: int, episodes: int) -> int:
+    """Env slots a rollout of `episodes` uses: num_envs, but no more than there are episodes."""
+    return max(1, min(num_envs, episodes))
 
 
 def render_frame(env: Any) -> Optional[np.ndarray]:

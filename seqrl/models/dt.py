@@ -23,6 +23,7 @@ from seqrl.models.backbone import (
 )
 from seqrl.models.base import HeadModel, HeadOutput
 from seqrl.models.dt_config import DTConfig
+from seqrl.models.encoders import state_encoder
 
 
 class DecisionTransformer(HeadModel):
@@ -42,7 +43,7 @@ class DecisionTransformer(HeadModel):
             self.predict_action = nn.Linear(h, spec.act_dim)
             self.units = UnitActions(spec)
         self.embed_return = nn.Linear(1, h)
-        self.embed_state = nn.Linear(spec.obs_dim, h)
+        self.embed_state = state_encoder(cfg.encoder, spec, h)  # nn.Linear, or the CNN for images
         self.embed_timestep = nn.Embedding(spec.max_ep_len, h)
         self.embed_ln = nn.LayerNorm(h)
         for layer in (self.embed_action, self.predict_action, self.embed_return, self.embed_state,
@@ -59,7 +60,7 @@ class DecisionTransformer(HeadModel):
 
     def tokens(
         self,
-        observations: torch.Tensor,  # [B, K, obs_dim] raw
+        observations: torch.Tensor,  # [B, K, *input_shape] raw
         actions: torch.Tensor,  # [B, K, act_dim] raw (or [B, K] int64)
         returns_to_go: torch.Tensor,  # [B, K] raw
         timesteps: torch.Tensor,  # [B, K] int64
@@ -75,7 +76,7 @@ class DecisionTransformer(HeadModel):
     def step_tokens(
         self,
         prev_actions: torch.Tensor,  # [M, act_dim] raw (or [M] int64): a_{t-1}
-        observations: torch.Tensor,  # [M, obs_dim] raw: s_t
+        observations: torch.Tensor,  # [M, *input_shape] raw: s_t
         returns_to_go: torch.Tensor,  # [M] raw: R_t
         timesteps: torch.Tensor,  # [M] int64: t
     ) -> torch.Tensor:
@@ -88,14 +89,14 @@ class DecisionTransformer(HeadModel):
     def _embedded(self, observations: torch.Tensor, actions: torch.Tensor,
                   returns_to_go: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Return, state and action embeddings before the timestep: [..., H] each for inputs [..., dim]."""
-        s = self.embed_state((observations - self.state_mean) / self.state_std)
+        s = self.embed_state(observations if self.spec.is_image else (observations - self.state_mean) / self.state_std)
         r = self.embed_return((returns_to_go / self.cfg.return_scale).unsqueeze(-1))
         a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.units.to_unit(actions))
         return r, s, a
 
     def hidden_states(
         self,
-        observations: torch.Tensor,  # [B, K, obs_dim] raw
+        observations: torch.Tensor,  # [B, K, *input_shape] raw
         actions: torch.Tensor,  # [B, K, act_dim] raw (or [B, K] int64)
         returns_to_go: torch.Tensor,  # [B, K] raw
         timesteps: torch.Tensor,  # [B, K] int64
@@ -137,7 +138,7 @@ class DecisionTransformer(HeadModel):
     @torch.no_grad()
     def act(
         self,
-        observations: torch.Tensor,  # [B, K, obs_dim]
+        observations: torch.Tensor,  # [B, K, *input_shape]
         actions: torch.Tensor,  # [B, K, act_dim] (slot K-1 unused) or [B, K]
         returns_to_go: torch.Tensor,  # [B, K]
         timesteps: torch.Tensor,  # [B, K]
@@ -153,7 +154,7 @@ class DecisionTransformer(HeadModel):
         cache: SlidingCache,  # from new_cache(); updated in place
         rows: Optional[np.ndarray],  # [M] int64 cache rows (None: all, in order)
         prev_actions: torch.Tensor,  # [M, act_dim] raw (or [M] int64): the previous step's action
-        observations: torch.Tensor,  # [M, obs_dim] raw
+        observations: torch.Tensor,  # [M, *input_shape] raw
         returns_to_go: torch.Tensor,  # [M] raw
         timesteps: torch.Tensor,  # [M] int64
         first: torch.Tensor,  # [M] bool: an episode's first step (no previous action)

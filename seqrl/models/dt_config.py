@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from seqrl.config import check_backbone
+from seqrl.config import ENCODERS, check_backbone, check_choice
 from seqrl.data.spec import DataNeeds
 from seqrl.errors import SeqrlError
 
@@ -27,6 +27,9 @@ class DTConfig:
     """Returns-to-go are divided by this before embedding."""
     activation: str = "relu"
     """MLP activation inside the GPT-2 blocks."""
+    encoder: str = "auto"
+    """State embedding: linear (vectors), nature_cnn (uint8 images, the DT paper's Atari encoder), or auto:
+    chosen by the data."""
     attention_band: int = 0
     """0: every token sees the whole window (the DT paper). N > 0: every token sees only the 3N-1 latest tokens,
     itself included (at the first layer s_t sees exactly its last N steps); needs --context-len >= n_layer * N, so
@@ -44,6 +47,7 @@ class DTConfig:
         if self.attention_band < 0 or self.attention_band * self.n_layer > self.context_len:
             raise SeqrlError(f"--attention-band {self.attention_band} needs 0 <= band and --context-len >= "
                              f"n_layer * band = {self.n_layer * max(self.attention_band, 0)}; got {self.context_len}")
+        check_choice(self.encoder, ENCODERS, "--encoder")
         if self.activation not in ACT2FN:
             raise SeqrlError(f"--activation {self.activation!r} unknown; e.g. relu, gelu, gelu_new, silu")
 

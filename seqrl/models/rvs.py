@@ -20,6 +20,7 @@ from seqrl.data.windows import Batch
 from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
 from seqrl.models.base import HeadModel, HeadOutput
+from seqrl.models.encoders import NatureCNN, encoder_kind
 from seqrl.models.rvs_config import RvSConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # clamp of the Gaussian's learned log-std in the NLL
@@ -33,8 +34,14 @@ class RvSModel(HeadModel):
         mean, std = spec.mean_std()
         self.register_buffer("state_mean", torch.from_numpy(mean), persistent=False)
         self.register_buffer("state_std", torch.from_numpy(std), persistent=False)
-        # goals: the env's goal vector where the data has one, else a slice of the observation
-        full = spec.goal_dim or spec.obs_dim
+        # images go through the CNN to hidden_dim features; vectors enter the MLP normalized
+        self.encoder = NatureCNN(spec.input_shape, cfg.hidden_dim) if encoder_kind(cfg.encoder, spec) == \
+            "nature_cnn" else None
+        if spec.is_image and cfg.conditioning == "goal" and not spec.goal_dim:
+            raise SeqrlError("rvs-g on image observations needs the env's goal vectors (achieved_goal / "
+                             "desired_goal in the data); an image is not a goal")
+        # goals: the env's goal vector where the data has one, else a slice of a vector observation
+        full = spec.goal_dim or (0 if spec.is_image else spec.obs_dim)
         dims = list(cfg.goal_dims) or list(range(full))
         if any(d < 0 or d >= full for d in dims):
             raise SeqrlError(f"--goal-dims {cfg.goal_dims} out of range for a goal of {full} values")
@@ -44,7 +51,7 @@ class RvSModel(HeadModel):
         self.register_buffer("goal_std", torch.tensor(gs, dtype=torch.float32)[self.goal_index], persistent=False)
         cond_dim = {"reward": 1, "goal": len(dims), "none": 0}[cfg.conditioning]
         layers: list[nn.Module] = []
-        width = spec.obs_dim + cond_dim
+        width = (cfg.hidden_dim if self.encoder is not None else spec.obs_dim) + cond_dim
         for _ in range(cfg.n_layers):
             layers += [nn.Linear(width, cfg.hidden_dim), nn.ReLU(), nn.Dropout(cfg.dropout)]
             width = cfg.hidden_dim
@@ -66,8 +73,8 @@ class RvSModel(HeadModel):
         return None
 
     def logits(self, observations: torch.Tensor, outcome: Optional[torch.Tensor]) -> torch.Tensor:
-        """observations [B, obs_dim] raw; outcome as in `condition` -> mean unit action [B, act_dim] or logits."""
-        x = (observations - self.state_mean) / self.state_std
+        """observations [B, *input_shape] raw; outcome as in `condition` -> mean unit action [B, act_dim] or logits."""
+        x = self.encoder(observations) if self.encoder is not None else (observations - self.state_mean) / self.state_std
         c = self.condition(outcome)
         if c is not None:
             x = torch.cat([x, c], dim=-1)

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Optional
 
+from seqrl.config import ENCODERS, check_choice
 from seqrl.data.spec import DataNeeds
 from seqrl.errors import SeqrlError
 
@@ -25,12 +26,16 @@ class RvSConfig:
     """What the policy is conditioned on: reward (RvS-R), goal (RvS-G) or none (BC). Set by --algo."""
     goal_dims: list[int] = field(default_factory=list)
     """Observation dimensions that form the goal for RvS-G (empty: the whole observation)."""
+    encoder: str = "auto"
+    """Observation input: linear (the normalized vector itself), nature_cnn (uint8 images encoded to hidden_dim
+    features), or auto: chosen by the data."""
 
     def __post_init__(self) -> None:
         if self.hidden_dim < 1 or self.n_layers < 0:
             raise SeqrlError("--hidden-dim must be >= 1 and --n-layers >= 0")
         if not 0 <= self.dropout < 1:
             raise SeqrlError(f"--dropout must be in [0, 1); got {self.dropout}")
+        check_choice(self.encoder, ENCODERS, "--encoder")
         if self.conditioning not in CONDITIONINGS:
             raise SeqrlError(f"conditioning must be one of {', '.join(CONDITIONINGS)}; got {self.conditioning!r}")
 

@@ -29,6 +29,9 @@ class TrajectoryTransformer(HeadModel):
     """The TT head: per-column bin embeddings, a GPT-2 stack and one output layer per predicted column."""
 
     def __init__(self, cfg: TTConfig, spec: DataSpec):
+        if spec.is_image:
+            raise SeqrlError(f"--algo tt makes one token per observation dimension, which images of shape "
+                             f"{tuple(spec.obs_shape)} do not fit; use dt, rvs-r, bc or bc with --top-percent")
         if spec.discrete:
             raise SeqrlError("--algo tt needs continuous actions (the data has discrete ones)")
         super().__init__(cfg, spec)

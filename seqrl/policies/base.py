@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Optional, Protocol
 
 import numpy as np
+import torch
 
 
 class Policy(Protocol):
@@ -17,8 +18,13 @@ class Policy(Protocol):
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
-        """obs [M, obs_dim] and the reward of each slot's previous step ([M]; ignored at an episode's
+        """obs [M, obs_dim] (or uint8 images [M, *input_shape]) and the reward of each slot's previous step ([M]; ignored at an episode's
         first step) -> actions [M, act_dim] (or [M] ints). Goal envs also pass their desired goals [M, goal_dim]."""
+
+
+def observation_tensor(obs: np.ndarray) -> torch.Tensor:
+    """Env observations [M, *input_shape] as a model takes them: uint8 images as they are, vectors as float32."""
+    return torch.as_tensor(obs, dtype=torch.uint8 if obs.dtype == np.uint8 else torch.float32)
 
 
 class EpisodeSeeded:

@@ -1,4 +1,5 @@
-"""Behaviour policies for `seqrl collect`: uniform random and scripted experts, optionally noisy.
+"""Behaviour policies for `seqrl collect`: uniform random and scripted experts, optionally noisy (Gaussian on
+continuous actions, epsilon-random on discrete ones).
 
 All implement the Policy interface, so collection is a recorded rollout.
 """
@@ -30,29 +31,39 @@ class RandomPolicy(EpisodeSeeded):
 
 
 class ScriptedPolicy(EpisodeSeeded):
-    """A scripted controller, optionally with Gaussian action noise of std `noise` clipped to the bounds."""
+    """A scripted controller with optional noise of level `noise`: continuous actions get Gaussian noise of
+    that std, clipped to the bounds; discrete ones are replaced by a uniform random action with that
+    probability (epsilon-greedy around the expert)."""
 
     def __init__(self, controller: Callable[..., np.ndarray], action_space: Any, noise: float, seed: int,
                  gain: float = 1.0):
         super().__init__(seed)
         self.controller, self.noise, self.gain = controller, noise, gain
-        self.low, self.high = action_space.low, action_space.high
+        self.space = action_space
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
-        a = self.controller(obs, goal=goal, gain=self.gain)
+        a = self.controller(obs, goal=goal, gain=self.gain, slots=slots)
+        if hasattr(self.space, "n"):
+            if self.noise > 0:
+                rngs = [self.rngs[int(s)] for s in slots]
+                explore = np.array([r.random() < self.noise for r in rngs])
+                random = np.array([r.integers(self.space.n) for r in rngs])
+                a = np.where(explore, random, a)
+            return np.asarray(a, np.int64)
         if self.noise > 0:
             a = a + np.stack([self.rngs[int(s)].normal(0.0, self.noise, size=a.shape[1:]) for s in slots])
-        return np.clip(a, self.low, self.high).astype(np.float32)
+        return np.clip(a, self.space.low, self.space.high).astype(np.float32)
 
 
-def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int,
+def make_behaviour_policy(spec: str, env_id: str, envs: list[Any], seed: int,
                           expert_gain: float = 1.0) -> Any:
-    """Parse --policy random|expert|expert:NOISE_STD into a behaviour policy (model:DIR is
-    seqrl.evaluation.collect's)."""
+    """Parse --policy random|expert|expert:NOISE_STD into a behaviour policy over the rollout's env slots `envs`
+    (model:DIR is seqrl.evaluation.collect's)."""
     kind, _, arg = spec.partition(":")
+    space = envs[0].action_space
     if kind == "random" and not arg:
-        return RandomPolicy(env.action_space, seed)
+        return RandomPolicy(space, seed)
     if kind == "expert":
         if env_id not in EXPERTS:
             raise SeqrlError(f"no scripted expert for {env_id}; experts exist for {', '.join(EXPERTS)}")
@@ -60,9 +71,10 @@ def make_behaviour_policy(spec: str, env_id: str, env: Any, seed: int,
             noise = float(arg) if arg else 0.0
         except ValueError:
             raise SeqrlError(f"--policy expert:NOISE_STD needs a number, got {arg!r}") from None
-        if noise < 0:
-            raise SeqrlError(f"--policy expert:NOISE_STD must be >= 0, got {noise}")
+        if noise < 0 or (hasattr(space, "n") and noise > 1):
+            raise SeqrlError(f"--policy expert:NOISE_STD must be >= 0 (and <= 1, a probability, for discrete "
+                             f"actions); got {noise}")
         if expert_gain <= 0:
             raise SeqrlError(f"--expert-gain must be > 0, got {expert_gain}")
-        return ScriptedPolicy(EXPERTS[env_id](env), env.action_space, noise, seed, expert_gain)
+        return ScriptedPolicy(EXPERTS[env_id](envs), space, noise, seed, expert_gain)
     raise SeqrlError(f"unknown --policy {spec!r}; use random, expert, expert:NOISE_STD or model:DIR")

@@ -16,6 +16,7 @@ import torch
 
 from seqrl.data.targets import decrement_target
 from seqrl.models.dt import DecisionTransformer
+from seqrl.policies.base import observation_tensor
 
 
 class DTTargets:
@@ -50,7 +51,7 @@ class DTWindowPolicy:
         self.model = model.eval()
         self.n = num_envs
         spec, k = model.spec, model.cfg.context_len
-        self.obs = torch.zeros(num_envs, k, spec.obs_dim)
+        self.obs = torch.zeros(num_envs, k, *spec.input_shape, dtype=torch.uint8 if spec.is_image else torch.float32)
         self.actions = torch.zeros((num_envs, k), dtype=torch.int64) if spec.discrete else torch.zeros(
             num_envs, k, spec.act_dim)
         self.rtg = torch.zeros(num_envs, k)
@@ -72,12 +73,12 @@ class DTWindowPolicy:
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
-        """obs [M, obs_dim], last_reward [M] -> actions [M, act_dim] or [M]. DT ignores an env's goal."""
+        """obs [M, *input_shape], last_reward [M] -> actions [M, act_dim] or [M]. DT ignores an env's goal."""
         s = slice(None) if all_slots(slots, self.n) else torch.as_tensor(slots)
         _, rtg = self.targets.step(last_reward, slots)
         for buf in self.buffers():  # the last K steps, shifted by one
             buf[s] = torch.roll(buf[s], -1, dims=1)
-        self.obs[s, -1] = torch.as_tensor(obs, dtype=torch.float32)
+        self.obs[s, -1] = torch.as_tensor(obs, dtype=self.obs.dtype)
         self.actions[s, -1] = 0
         self.rtg[s, -1] = rtg
         self.timesteps[s, -1] = torch.as_tensor(self.targets.t[slots])
@@ -110,11 +111,11 @@ class DTStreamPolicy:
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
-        """obs [M, obs_dim], last_reward [M] -> actions [M, act_dim] or [M]. DT ignores an env's goal."""
+        """obs [M, *input_shape], last_reward [M] -> actions [M, act_dim] or [M]. DT ignores an env's goal."""
         every = all_slots(slots, self.n)
         s = slice(None) if every else torch.as_tensor(slots)
         first, rtg = self.targets.step(last_reward, slots)
-        inputs = (self.prev_action[s], torch.as_tensor(obs, dtype=torch.float32), rtg,
+        inputs = (self.prev_action[s], observation_tensor(obs), rtg,
                   torch.from_numpy(self.targets.t[slots]), torch.from_numpy(first))
         dev = self.model.state_mean.device
         action = self.model.act_streaming(self.cache, None if every else slots, *(x.to(dev) for x in inputs)).cpu()

@@ -1,21 +1,35 @@
-"""Scripted experts for `seqrl collect`: controllers that read the env's observation (and goal).
+"""Scripted experts for `seqrl collect`: controllers that read the env's observation (and goal), or, for the
+pixel envs, the env's internal state (track geometry, the Atari RAM).
 
-Each factory takes the env and returns controller(obs [M, obs_dim], goal [M, goal_dim] or None, gain)
--> actions [M, act_dim]. `gain` scales the proportional gain: above 1 the controller over-drives the
-joints, a deterministic lower-quality behaviour, like an early training checkpoint.
+Each factory takes the rollout's envs (one per slot) and returns controller(obs [M, ...], goal [M, goal_dim]
+or None, gain, slots [M]) -> actions [M, act_dim] (or [M] ints). `gain` scales the proportional gain: above 1
+the controller over-drives the joints, a deterministic lower-quality behaviour, like an early training
+checkpoint.
 """
 
 from __future__ import annotations
 
 from typing import Any, Callable, Optional
 
+import math
+
 import numpy as np
 
+from seqrl.envs.pixels import PIXEL_DOT_SPEED
 from seqrl.errors import SeqrlError
 
 REACHER_LINKS = (0.1, 0.11)  # shoulder to elbow, elbow to fingertip
 REACHER_KP, REACHER_KD = 0.5, 0.1  # PD gains on the joint-angle error and the joint velocities
 MAZE_KP, MAZE_KD = 10.0, 1.0  # PD gains toward the next waypoint
+CAR_LOOKAHEAD = 6  # track points ahead of the nearest one that the car steers toward (pure pursuit)
+CAR_STEER_GAIN = 2.0  # steering per radian of heading error to the look-ahead point
+CAR_CURVE_AHEAD = 15  # track points ahead where the heading change is measured
+CAR_SHARP_TURN = 0.5  # heading change (radians) above which the car slows to CAR_CURVE_SPEED
+CAR_TOP_SPEED, CAR_CURVE_SPEED = 80.0, 35.0  # target speeds (Box2D units) on straights and in sharp turns
+CAR_GAS, CAR_BRAKE, CAR_BRAKE_MARGIN = 0.5, 0.4, 10.0  # pedal levels; brake above the target speed + margin
+BREAKOUT_RAM = {"ball_x": 99, "ball_y": 101, "paddle_x": 72}  # RAM addresses of the positions
+BREAKOUT_OFFSET, BREAKOUT_DEADBAND = 10, 2  # paddle x + offset is aligned with the ball's x, within the deadband
+BREAKOUT_ACTIONS = {"noop": 0, "fire": 1, "right": 2, "left": 3}  # the minimal action set
 
 
 def reacher_expert(obs: np.ndarray, gain: float = 1.0) -> np.ndarray:
@@ -50,8 +64,8 @@ class PointMazeExpert:
     obs [M, 4]: x, y, vx, vy; goal [M, 2]. `gain` scales the proportional gain.
     """
 
-    def __init__(self, env: Any):
-        self.maze = env.unwrapped.maze
+    def __init__(self, envs: list[Any]):
+        self.maze = envs[0].unwrapped.maze
         self.grid = np.asarray(self.maze.maze_map)
 
     def _next_cell(self, start: tuple[int, int], goal: tuple[int, int]) -> tuple[int, int]:
@@ -76,7 +90,8 @@ class PointMazeExpert:
             cell = prev[cell]
         return cell
 
-    def __call__(self, obs: np.ndarray, goal: Optional[np.ndarray] = None, gain: float = 1.0) -> np.ndarray:
+    def __call__(self, obs: np.ndarray, goal: Optional[np.ndarray] = None, gain: float = 1.0,
+                 slots: Optional[np.ndarray] = None) -> np.ndarray:
         if goal is None:
             raise SeqrlError("the PointMaze expert needs the env's desired goal")
         actions = np.zeros((len(obs), 2), np.float32)
@@ -90,12 +105,63 @@ class PointMazeExpert:
         return actions
 
 
-def reacher_factory(env: Any) -> Callable[..., np.ndarray]:
-    return lambda obs, goal=None, gain=1.0: reacher_expert(obs, gain)
+def reacher_factory(envs: list[Any]) -> Callable[..., np.ndarray]:
+    return lambda obs, goal=None, gain=1.0, slots=None: reacher_expert(obs, gain)
 
 
-# env id -> factory(env) -> controller(obs [M, obs_dim], goal [M, goal_dim] or None, gain) -> actions [M, act_dim]
-EXPERTS: dict[str, Callable[[Any], Callable[..., np.ndarray]]] = {
+def car_racing_action(car_env: Any) -> np.ndarray:
+    """CarRacing: pure pursuit of the track point CAR_LOOKAHEAD ahead of the nearest one, at a target speed
+    that drops before sharp turns. Reads the track and the car's hull from the (unwrapped) env.  -> [3]"""
+    track = np.array([(t[2], t[3]) for t in car_env.track])  # [P, 2] centre line
+    hull = car_env.car.hull
+    pos = np.array(hull.position)
+    forward, right = np.array(hull.GetWorldVector((0, 1))), np.array(hull.GetWorldVector((1, 0)))
+    nearest = int(np.argmin(((track - pos) ** 2).sum(1)))
+    to_target = track[(nearest + CAR_LOOKAHEAD) % len(track)] - pos
+    steer = np.clip(CAR_STEER_GAIN * math.atan2(float(to_target @ right), float(to_target @ forward)), -1, 1)
+    here, ahead = (track[(nearest + k + 1) % len(track)] - track[(nearest + k) % len(track)]
+                   for k in (0, CAR_CURVE_AHEAD))
+    turn = abs(math.atan2(here[0] * ahead[1] - here[1] * ahead[0], float(here @ ahead)))
+    target = CAR_CURVE_SPEED if turn > CAR_SHARP_TURN else CAR_TOP_SPEED
+    speed = float(np.linalg.norm(hull.linearVelocity))
+    return np.array([steer, CAR_GAS if speed < target else 0.0,
+                     CAR_BRAKE if speed > target + CAR_BRAKE_MARGIN else 0.0], np.float32)
+
+
+def breakout_action(ram: np.ndarray) -> int:
+    """Breakout: serve when no ball is in play, else move the paddle under the ball (positions from RAM)."""
+    ball_x, ball_y, paddle_x = (int(ram[BREAKOUT_RAM[k]]) for k in ("ball_x", "ball_y", "paddle_x"))
+    if ball_y == 0:
+        return BREAKOUT_ACTIONS["fire"]
+    error = paddle_x + BREAKOUT_OFFSET - ball_x
+    return BREAKOUT_ACTIONS["left" if error > BREAKOUT_DEADBAND else "right" if error < -BREAKOUT_DEADBAND else "noop"]
+
+
+def car_racing_factory(envs: list[Any]) -> Callable[..., np.ndarray]:
+    return lambda obs, goal=None, gain=1.0, slots=None: np.stack(
+        [car_racing_action(envs[int(s)].unwrapped) for s in slots])
+
+
+def breakout_factory(envs: list[Any]) -> Callable[..., np.ndarray]:
+    return lambda obs, goal=None, gain=1.0, slots=None: np.array(
+        [breakout_action(envs[int(s)].unwrapped.ale.getRAM()) for s in slots])
+
+
+def pixel_dot_factory(envs: list[Any]) -> Callable[..., np.ndarray]:
+    """PixelDot: move the dot toward the centre (discrete: stay once within half a move of it)."""
+    def controller(obs: np.ndarray, goal: Any = None, gain: float = 1.0, slots: Any = None) -> np.ndarray:
+        dots = [envs[int(s)].unwrapped for s in slots]
+        error = np.array([0.5 - d.position for d in dots]) / PIXEL_DOT_SPEED  # [M] in moves
+        if dots[0].continuous:
+            return np.clip(gain * error, -1, 1).astype(np.float32)[:, None]
+        return np.where(error > 0.5, 2, np.where(error < -0.5, 0, 1))  # right, left, stay
+    return controller
+
+
+# env id -> factory(envs) -> controller(obs, goal [M, goal_dim] or None, gain, slots [M]) -> actions [M, ...]
+EXPERTS: dict[str, Callable[[list[Any]], Callable[..., np.ndarray]]] = {
     "Reacher-v5": reacher_factory, "Reacher-v4": reacher_factory,
     **{f"PointMaze_{m}-v3": PointMazeExpert for m in ("UMaze", "Open", "Medium", "Large")},
+    "seqrl/CarRacing-v0": car_racing_factory, "seqrl/Breakout-v0": breakout_factory,
+    "seqrl/PixelDot-v0": pixel_dot_factory,
 }

@@ -10,6 +10,7 @@ import torch
 from seqrl.data.targets import average_reward_to_go, decrement_target
 from seqrl.errors import SeqrlError
 from seqrl.models.rvs import RvSModel
+from seqrl.policies.base import observation_tensor
 
 
 class RvSPolicy:
@@ -39,7 +40,7 @@ class RvSPolicy:
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
-        """obs [M, obs_dim], last_reward [M], goal [M, goal_dim] or None -> actions [M, act_dim] or [M]."""
+        """obs [M, *input_shape], last_reward [M], goal [M, goal_dim] or None -> actions [M, act_dim] or [M]."""
         first = self.t[slots] == 0
         self.remaining[slots] = np.where(first, self.remaining[slots],
                                          decrement_target(self.remaining[slots], last_reward))
@@ -61,5 +62,5 @@ class RvSPolicy:
                                  "per goal dimension")
         self.t[slots] += 1
         dev = self.model.state_mean.device
-        return self.model.act(torch.as_tensor(obs, dtype=torch.float32).to(dev),
+        return self.model.act(observation_tensor(obs).to(dev),
                               None if outcome is None else outcome.to(dev)).cpu().numpy()
