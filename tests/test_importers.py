@@ -45,7 +45,8 @@ def test_d4rl_hdf5_splits_and_keeps_termination_apart(tmp_path):
 def test_d4rl_shape_mismatch_with_env_is_an_error(tmp_path):
     p = tmp_path / "hopper-bad.hdf5"
     write_d4rl(p, n_obs=5)
-    with pytest.raises(SeqrlError, match="field .observations. has per-step shape \(5,\), expected \(11,\).*observation space"):
+    with pytest.raises(SeqrlError, match=r"field .observations. has per-step shape \(5,\), expected \(11,\).*"
+                                         "observation space"):
         load_source(str(p))
 
 

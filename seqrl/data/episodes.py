@@ -128,8 +128,13 @@ class Episodes:
         except Exception as e:  # a missing, cut-off or garbage Arrow file: pyarrow, datasets and OS errors
             raise SeqrlError(f"{path / 'episodes'} is missing or corrupt (not a readable Arrow dataset: "
                              f"{type(e).__name__})") from None
-        cols = {k: ds[k] for k in stored_fields(ds.column_names)}
+        images = ds.features["observations"].dtype == "uint8"  # read from the Arrow buffer, not as int64 lists
+        cols = {k: ds[k] for k in stored_fields(ds.column_names) if not (images and k == "observations")}
         episodes = [episode_arrays({k: v[i] for k, v in cols.items()}) for i in range(len(ds))]
+        if images:
+            frames = arrow_frames(ds.data.column("observations"), ds.features["observations"].shape[1:])
+            for ep, obs in zip(episodes, frames):
+                ep["observations"] = obs
         return cls(episodes, read_json_object(path / METADATA_FILE))
 
     def summary(self) -> dict[str, Any]:
@@ -169,6 +174,23 @@ def stored_fields(columns: list[str]) -> tuple[str, ...]:
     return FIELDS + tuple(k for k in OPTIONAL_FIELDS if k in columns)
 
 
+def arrow_frames(column: Any, frame_shape: tuple[int, ...]) -> list[np.ndarray]:
+    """Each episode's uint8 frames [T, *frame_shape] from a stored image column (a pyarrow ChunkedArray of
+    nested lists): views of the Arrow buffer, which `datasets` memory-maps from disk."""
+    import pyarrow as pa
+
+    out = []
+    for chunk in column.chunks:
+        lists = chunk.storage if isinstance(chunk, pa.ExtensionArray) else chunk
+        starts = np.asarray(lists.offsets) - lists.offsets[0].as_py()  # [E + 1] step offsets within the chunk
+        values = lists
+        while not pa.types.is_primitive(values.type):
+            values = values.flatten()
+        frames = values.to_numpy(zero_copy_only=False).reshape(-1, *frame_shape)
+        out += [frames[a:b] for a, b in zip(starts[:-1], starts[1:])]
+    return out
+
+
 def array_feature(shape: tuple[int, ...], dtype: str, first: Optional[int] = None) -> Any:
     """The `datasets` feature of an array [first (None: any length), *shape]."""
     import datasets
@@ -177,14 +199,31 @@ def array_feature(shape: tuple[int, ...], dtype: str, first: Optional[int] = Non
     return kinds[len(shape)](shape=(first, *shape), dtype=dtype)
 
 
+def is_image(key: str, value: Any) -> bool:
+    """An image field of a stored episode: integer observations with 2+ dimensions per step (a final
+    observation: 2+ dimensions)."""
+    a = np.asarray(value)
+    per_step = a.ndim - 1 if key == "observations" else a.ndim if key == FINAL_OBSERVATION else 0
+    return per_step >= 2 and a.dtype.kind in "iu"
+
+
 def episode_arrays(row: dict[str, Any]) -> dict[str, np.ndarray]:
     """One stored episode's fields (arrays or nested lists) as numpy arrays in the schema's dtypes (images
     stay uint8)."""
-    ep = {k: np.asarray(v) if k in ("observations", FINAL_OBSERVATION) and np.asarray(v).dtype == np.uint8
-          else np.asarray(v, dtype=FIELD_DTYPES.get(k)) for k, v in row.items()}
+    ep = {k: np.asarray(v, dtype=FIELD_DTYPES.get(k)) for k, v in row.items() if not is_image(k, v)}
+    ep.update({k: np.asarray(v).astype(np.uint8) for k, v in row.items() if is_image(k, v)})
     if ep["actions"].dtype.kind == "f":
         ep["actions"] = ep["actions"].astype(np.float32)
     return ep
+
+
+def stack_frames(frames: np.ndarray, stack: int) -> np.ndarray:
+    """One episode's frames [T, *frame] -> the env's stacks [T, stack, *frame] (FrameStackObservation with
+    padding "reset": before the start, the first frame); stack 1 returns the frames unchanged."""
+    if stack == 1:
+        return frames
+    index = np.maximum(np.arange(len(frames))[:, None] - np.arange(stack - 1, -1, -1), 0)  # [T, stack]
+    return frames[index]
 
 
 def merge_episodes(parts: list[Episodes]) -> Episodes:
@@ -221,7 +260,8 @@ def validate(data: Episodes, observation_space: Optional[dict] = None, action_sp
     """Raise SeqrlError naming the episode and field of the first problem found.
 
     Checks: at least one episode, no empty episodes, all fields present with matching lengths,
-    finite values, vector or uint8 image observations, one observation/action shape throughout, and agreement with the given spaces
+    finite values, vector or uint8 image observations, one observation/action shape throughout, and agreement
+    with the given spaces
     (JSON descriptions from `seqrl.envs.space_to_json`; default: the dataset's metadata).
     """
     if len(data.episodes) == 0:

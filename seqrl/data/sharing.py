@@ -19,6 +19,7 @@ from seqrl.data.episodes import (
     FINAL_OBSERVATION,
     Episodes,
     episode_arrays,
+    stack_frames,
     stored_fields,
     validate,
 )
@@ -34,18 +35,20 @@ def episode_table(data: Episodes) -> Any:
     """One Parquet row per episode; per-step arrays as (nested) lists, built from flat numpy buffers."""
     import pyarrow as pa
 
+    def rows(flat: np.ndarray) -> Any:
+        """[N, *shape] -> N rows of nested fixed-size lists."""
+        values = pa.array(flat.reshape(-1))
+        for dim in reversed(flat.shape[1:]):
+            values = pa.FixedSizeListArray.from_arrays(values, dim)
+        return values
+
     def column(arrays: list[np.ndarray]) -> Any:
         offsets = np.concatenate([[0], np.cumsum([len(a) for a in arrays])]).astype(np.int32)
-        flat = np.concatenate(arrays)
-        values = pa.array(flat.reshape(-1)) if flat.ndim == 1 else pa.FixedSizeListArray.from_arrays(
-            pa.array(flat.reshape(-1)), flat.shape[1])
-        return pa.ListArray.from_arrays(pa.array(offsets), values)
+        return pa.ListArray.from_arrays(pa.array(offsets), rows(np.concatenate(arrays)))
 
     names = stored_fields(list(data.episodes[0]))
     return pa.table({k: column([np.asarray(e[k]) for e in data.episodes]) if k != FINAL_OBSERVATION
-                     else pa.FixedSizeListArray.from_arrays(pa.array(np.stack([e[k] for e in data.episodes])
-                                                                      .reshape(-1)), data.episodes[0][k].shape[0])
-                     for k in names})
+                     else rows(np.stack([e[k] for e in data.episodes])) for k in names})
 
 
 def hub_layout_files(data: Episodes, repo_id: str) -> dict[str, bytes]:
@@ -124,7 +127,9 @@ def export_minari(data: Episodes, dataset_id: str) -> Any:
         raise SeqrlError("Minari needs the dataset's env id; this dataset does not record one")
     if dataset_id in set(minari.list_local_datasets()):
         raise SeqrlError(f"Minari dataset {dataset_id!r} already exists locally; choose another --dataset-id")
-    buffers = [EpisodeBuffer(observations=np.concatenate([e["observations"], e[FINAL_OBSERVATION][None]]),
+    stack = int(data.metadata.get("frame_stack", 1))  # Minari keeps observations as the env gives them: stacks
+    buffers = [EpisodeBuffer(observations=stack_frames(np.concatenate([e["observations"], e[FINAL_OBSERVATION][None]]),
+                                                       stack),
                              actions=np.asarray(e["actions"]), rewards=np.asarray(e["rewards"], np.float64),
                              terminations=np.asarray(e["terminations"]), truncations=np.asarray(e["truncations"]))
                for e in data.episodes]

@@ -2,10 +2,10 @@
 
 Discrete observations reach the policy one-hot encoded; goal envs' dict observations are split into
 the observation vector and the desired goal; images reach it as uint8 (frame stacks whole, while a
-recording keeps only each stack's newest frame, which the data pipeline restacks by index). Episode i (0-based, per target) is reset with seed + i on
-whichever env slot runs it, so returns do not depend on the number of envs, and every env runs its share
-of episodes to the end (no bias toward short episodes). Only slots with an unfinished episode are
-stepped and fed to the policy.
+recording keeps only each stack's newest frame, which the data pipeline restacks by index). Episode i
+(0-based, per target) is reset with seed + i on whichever env slot runs it, so returns do not depend on
+the number of envs, and every env runs its share of episodes to the end (no bias toward short episodes).
+Only slots with an unfinished episode are stepped and fed to the policy.
 """
 
 from __future__ import annotations

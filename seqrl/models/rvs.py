@@ -74,7 +74,10 @@ class RvSModel(HeadModel):
 
     def logits(self, observations: torch.Tensor, outcome: Optional[torch.Tensor]) -> torch.Tensor:
         """observations [B, *input_shape] raw; outcome as in `condition` -> mean unit action [B, act_dim] or logits."""
-        x = self.encoder(observations) if self.encoder is not None else (observations - self.state_mean) / self.state_std
+        if self.encoder is not None:
+            x = self.encoder(observations)
+        else:
+            x = (observations - self.state_mean) / self.state_std
         c = self.condition(outcome)
         if c is not None:
             x = torch.cat([x, c], dim=-1)

@@ -18,8 +18,9 @@ class Policy(Protocol):
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
-        """obs [M, obs_dim] (or uint8 images [M, *input_shape]) and the reward of each slot's previous step ([M]; ignored at an episode's
-        first step) -> actions [M, act_dim] (or [M] ints). Goal envs also pass their desired goals [M, goal_dim]."""
+        """obs [M, obs_dim] (or uint8 images [M, *input_shape]) and the reward of each slot's previous step
+        ([M]; ignored at an episode's first step) -> actions [M, act_dim] (or [M] ints). Goal envs also pass
+        their desired goals [M, goal_dim]."""
 
 
 def observation_tensor(obs: np.ndarray) -> torch.Tensor:

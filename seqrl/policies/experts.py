@@ -9,9 +9,8 @@ checkpoint.
 
 from __future__ import annotations
 
-from typing import Any, Callable, Optional
-
 import math
+from typing import Any, Callable, Optional
 
 import numpy as np
 
