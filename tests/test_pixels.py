@@ -177,3 +177,14 @@ def test_the_cnn_refuses_vectors():
     with pytest.raises(SeqrlError, match="--encoder nature_cnn needs image observations; this data has vectors of 3"):
         state_encoder("nature_cnn", spec, 8)
     assert isinstance(state_encoder("auto", spec, 8), torch.nn.Linear)
+
+
+def test_an_image_dt_is_not_exported_to_transformers():
+    from seqrl.models.dt import DecisionTransformer
+    from seqrl.models.transformers_dt import check_exportable
+
+    frames, _ = play(frame_stack=2, episodes=2)
+    spec = DataSpec.from_episodes(frame_episodes(frames, 2), "dot")
+    model = DecisionTransformer(model_config("dt", embed_dim=16, n_layer=1, context_len=4), spec)
+    with pytest.raises(SeqrlError, match=r"takes images of shape \(2, 36, 36\) through a CNN"):
+        check_exportable(model)

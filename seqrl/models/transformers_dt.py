@@ -23,6 +23,9 @@ HF_POSITIONS = 1024  # transformers' default n_positions; only row 0 is ever rea
 
 def check_exportable(model: DecisionTransformer) -> None:
     """One-line errors for the DTs transformers cannot express."""
+    if model.spec.is_image:
+        raise SeqrlError("transformers' DecisionTransformerModel embeds state vectors with one linear layer; this DT "
+                         f"takes images of shape {model.spec.input_shape} through a CNN")
     if model.spec.discrete:
         raise SeqrlError("transformers' DecisionTransformerModel has continuous actions only; this DT is discrete")
     if model.band is not None:
