@@ -188,3 +188,11 @@ def test_an_image_dt_is_not_exported_to_transformers():
     model = DecisionTransformer(model_config("dt", embed_dim=16, n_layer=1, context_len=4), spec)
     with pytest.raises(SeqrlError, match=r"takes images of shape \(2, 36, 36\) through a CNN"):
         check_exportable(model)
+
+
+def test_atari_scores_are_human_normalized():
+    from seqrl.data.scores import normalized_score, reference_returns
+
+    assert reference_returns("seqrl/Breakout-v0") == (1.7, 30.5)
+    assert normalized_score(16.1, *reference_returns("seqrl/Breakout-v0")) == pytest.approx(50.0)  # (16.1-1.7)/28.8
+    assert normalized_score(-3.05, *reference_returns("seqrl/Pong-v0")) == pytest.approx(50.0)  # (-3.05+20.7)/35.3
