@@ -196,3 +196,23 @@ def test_atari_scores_are_human_normalized():
     assert reference_returns("seqrl/Breakout-v0") == (1.7, 30.5)
     assert normalized_score(16.1, *reference_returns("seqrl/Breakout-v0")) == pytest.approx(50.0)  # (16.1-1.7)/28.8
     assert normalized_score(-3.05, *reference_returns("seqrl/Pong-v0")) == pytest.approx(50.0)  # (-3.05+20.7)/35.3
+
+
+def test_frames_gather_across_runs_without_copying_the_dataset(tmp_path):
+    from seqrl.data.episodes import adjacent_runs
+    from seqrl.data.windows import Frames
+
+    buffer = np.arange(10 * 36 * 36, dtype=np.uint8).reshape(10, 36, 36)
+    other = np.ones((4, 36, 36), np.uint8)
+    runs = adjacent_runs([buffer[:3], buffer[3:7], buffer[7:], other])
+    assert len(runs) == 2 and np.shares_memory(runs[0], buffer) and runs[0].shape == (10, 36, 36)
+    frames = Frames([buffer[:3], buffer[3:7], buffer[7:], other])
+    idx = torch.tensor([[13, 0], [9, 10]])
+    np.testing.assert_array_equal(frames[idx].numpy(), np.concatenate([buffer, other])[idx.numpy()])
+    _, data = collect(DOT, "random", 3, out=str(tmp_path / "dot"), num_envs=3)
+    episodes = Episodes.load(tmp_path / "dot")
+    assert not episodes.episodes[0]["observations"].flags.writeable  # a view of the memory-mapped Arrow file
+    loaded = FlatEpisodes(episodes).observations
+    assert np.shares_memory(loaded.runs[0].numpy(), episodes.episodes[0]["observations"])  # and not copied
+    np.testing.assert_array_equal(loaded[torch.arange(len(loaded))].numpy(),
+                                  np.concatenate([e["observations"] for e in data.episodes]))

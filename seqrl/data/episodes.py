@@ -217,6 +217,29 @@ def episode_arrays(row: dict[str, Any]) -> dict[str, np.ndarray]:
     return ep
 
 
+def adjacent_runs(arrays: list[np.ndarray]) -> list[np.ndarray]:
+    """The arrays grouped into runs that lie end to end in one buffer (as the image frames `Episodes.load`
+    maps from the Arrow file do, one run per record batch), each run one view [n, *shape] without a copy;
+    arrays in no common buffer come back one run each."""
+    runs: list[list[np.ndarray]] = []
+    for a in arrays:
+        last = runs[-1][-1] if runs else None
+        if last is not None and a.flags.c_contiguous and last.flags.c_contiguous and a.dtype == last.dtype \
+                and a.shape[1:] == last.shape[1:] and a.ctypes.data == last.ctypes.data + last.nbytes \
+                and a.base is not None and a.base is last.base:
+            runs[-1].append(a)
+        else:
+            runs.append([a])
+    return [run[0] if len(run) == 1 else _spanning_view(run) for run in runs]
+
+
+def _spanning_view(run: list[np.ndarray]) -> np.ndarray:
+    """One read-only view over `run`, consecutive slices of the same base array (checked by the caller)."""
+    first = run[0]
+    return np.lib.stride_tricks.as_strided(first, (sum(len(a) for a in run), *first.shape[1:]), first.strides,
+                                           writeable=False)
+
+
 def stack_frames(frames: np.ndarray, stack: int) -> np.ndarray:
     """One episode's frames [T, *frame] -> the env's stacks [T, stack, *frame] (FrameStackObservation with
     padding "reset": before the start, the first frame); stack 1 returns the frames unchanged."""

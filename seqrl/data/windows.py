@@ -15,13 +15,14 @@ repeated before the start, which is what gymnasium's FrameStackObservation gives
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, fields
 from typing import Optional
 
 import numpy as np
 import torch
 
-from seqrl.data.episodes import Episodes
+from seqrl.data.episodes import Episodes, adjacent_runs
 from seqrl.data.targets import flat_discounted_values, flat_returns_to_go, hindsight_goal_indices
 
 
@@ -46,6 +47,46 @@ class Batch:
                         for f in fields(self)})
 
 
+MAX_FRAME_RUNS = 64  # more separate buffers than this: image frames are copied into one array instead
+
+
+class Frames:
+    """uint8 image frames [N, *frame] of all episodes, gathered by flat index without copying the dataset.
+
+    Frames loaded from a saved dataset stay views of the memory-mapped Arrow file (one run per record
+    batch), so a dataset larger than RAM trains, paging in the frames each batch reads. Frames in many
+    separate arrays (e.g. just collected) are copied into one.
+    """
+
+    def __init__(self, episodes: list[np.ndarray]):
+        runs = adjacent_runs(episodes)
+        if len(runs) > MAX_FRAME_RUNS:
+            runs = [np.concatenate(runs)]
+        with warnings.catch_warnings():  # read-only memory: frames are only ever gathered, never written
+            warnings.simplefilter("ignore", UserWarning)
+            self.runs = [torch.from_numpy(r) for r in runs]
+        lengths = torch.tensor([len(r) for r in runs])
+        self.ends = torch.cumsum(lengths, 0)  # [R] exclusive flat end of each run
+        self.shape = (int(self.ends[-1]), *runs[0].shape[1:])
+        self.dtype = torch.uint8
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, idx: torch.Tensor) -> torch.Tensor:
+        """Frames at flat indices idx [...] -> [..., *frame]."""
+        if len(self.runs) == 1:
+            return self.runs[0][idx]
+        run = torch.bucketize(idx, self.ends, right=True)  # [...] which run holds each index
+        out = torch.empty((*idx.shape, *self.shape[1:]), dtype=self.dtype)
+        start = 0
+        for r, frames in enumerate(self.runs):
+            hit = run == r
+            out[hit] = frames[idx[hit] - start]
+            start = int(self.ends[r])
+        return out
+
+
 class FlatEpisodes:
     """All episodes laid end to end as tensors, with per-step episode bounds.
 
@@ -59,8 +100,10 @@ class FlatEpisodes:
         self.ends = np.cumsum(lengths)  # [E] exclusive
         self.starts = self.ends - lengths  # [E]
         cat = lambda k: np.concatenate([e[k] for e in eps])  # noqa: E731
-        obs = cat("observations")
-        self.observations = torch.from_numpy(obs if obs.dtype == np.uint8 else obs.astype(np.float32))  # [N, *obs]
+        if eps[0]["observations"].dtype == np.uint8:
+            self.observations: torch.Tensor | Frames = Frames([e["observations"] for e in eps])  # [N, *frame]
+        else:
+            self.observations = torch.from_numpy(cat("observations").astype(np.float32))  # [N, obs_dim]
         self.frame_stack = int(data.metadata.get("frame_stack", 1))  # frames per observation a window holds
         actions = cat("actions")
         self.actions = torch.from_numpy(actions.astype(np.int64 if actions.ndim == 1 else np.float32))
