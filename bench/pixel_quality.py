@@ -68,9 +68,9 @@ def run_one(name: str, head: str, seed: int, steps: int, episodes: int, data: Pa
     train_cpu = None
     if not (out / "config.json").is_file() or json.loads((out / "config.json").read_text())["training"].get(
             "trained_steps") != steps:
-        train_cpu = run_logged(["train", "--dataset", str(path), "--out", str(out), "--seed", str(seed), "--steps", str(steps),
-                    "--threads", "1", "--log-every", "100", "--checkpoint-every", str(steps), "--resume",
-                    *HEADS[head]], work / f"{out.name}.train.log")
+        train_cpu = run_logged(["train", "--dataset", str(path), "--out", str(out), "--seed", str(seed), "--steps",
+                                str(steps), "--threads", "1", "--log-every", "100", "--checkpoint-every", str(steps),
+                                "--resume", *HEADS[head]], work / f"{out.name}.train.log")
     train_s = time.perf_counter() - t0
     target = DATASETS[name][4] if head == "dt" else 0.0
     t0 = time.perf_counter()
