@@ -24,11 +24,13 @@ from threading import Lock
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, ROOT, merge_rows  # noqa: E402
 
-DATASETS = {  # name -> (env, policy, episodes, eval episode cap, target DT is commanded with)
-    "car-expert": ("seqrl/CarRacing-v0", "expert", 10, None, 900.0),
-    "car-noise0.4": ("seqrl/CarRacing-v0", "expert:0.4", 10, None, 900.0),
-    "car-noise0.8": ("seqrl/CarRacing-v0", "expert:0.8", 10, None, 900.0),
-    "breakout-eps0.3": ("seqrl/Breakout-v0", "expert:0.3", 40, 5000, 60.0),
+# name -> (env, policy, episodes, eval episode cap, DT's target, DT's return scale: CarRacing's returns are ~1000
+# as MuJoCo's, so the gym setting; Breakout's raw game score, unscaled, as the DT paper's Atari code)
+DATASETS = {
+    "car-expert": ("seqrl/CarRacing-v0", "expert", 10, None, 900.0, 1000.0),
+    "car-noise0.4": ("seqrl/CarRacing-v0", "expert:0.4", 10, None, 900.0, 1000.0),
+    "car-noise0.8": ("seqrl/CarRacing-v0", "expert:0.8", 10, None, 900.0, 1000.0),
+    "breakout-eps0.3": ("seqrl/Breakout-v0", "expert:0.3", 40, 5000, 60.0, 1.0),
 }
 HEADS = {  # head -> seqrl train options (CPU-sized)
     "dt": ["--algo", "dt", "--context-len", "8", "--batch-size", "16", "--warmup-steps", "200", "--lr", "3e-4"],
@@ -50,7 +52,7 @@ def run_logged(args: list[str], log: Path) -> float:
 
 
 def dataset(name: str, data: Path) -> Path:
-    env, policy, episodes, _, _ = DATASETS[name]
+    env, policy, episodes = DATASETS[name][:3]
     path = data / name
     if not path.is_dir():
         data.mkdir(parents=True, exist_ok=True)
@@ -63,6 +65,7 @@ def run_one(name: str, head: str, seed: int, steps: int, episodes: int, data: Pa
     path = dataset(name, data)
     out = work / f"{name}-{head}-s{seed}-{steps}"
     cap = DATASETS[name][3]
+    scale = ["--return-scale", str(DATASETS[name][5])] if head == "dt" else []
     limit = ["--max-episode-steps", str(cap)] if cap else []
     t0 = time.perf_counter()
     train_cpu = None
@@ -70,7 +73,7 @@ def run_one(name: str, head: str, seed: int, steps: int, episodes: int, data: Pa
             "trained_steps") != steps:
         train_cpu = run_logged(["train", "--dataset", str(path), "--out", str(out), "--seed", str(seed), "--steps",
                                 str(steps), "--threads", "1", "--log-every", "100", "--checkpoint-every", str(steps),
-                                "--resume", *HEADS[head]], work / f"{out.name}.train.log")
+                                "--resume", *HEADS[head], *scale], work / f"{out.name}.train.log")
     train_s = time.perf_counter() - t0
     target = DATASETS[name][4] if head == "dt" else 0.0
     t0 = time.perf_counter()
