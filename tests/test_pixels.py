@@ -216,3 +216,37 @@ def test_frames_gather_across_runs_without_copying_the_dataset(tmp_path):
     assert np.shares_memory(loaded.runs[0].numpy(), episodes.episodes[0]["observations"])  # and not copied
     np.testing.assert_array_equal(loaded[torch.arange(len(loaded))].numpy(),
                                   np.concatenate([e["observations"] for e in data.episodes]))
+
+
+def test_the_window_policy_caches_each_steps_embedding_and_acts_as_the_full_window():
+    from seqrl.models.dt import DecisionTransformer
+    from seqrl.policies.dt import DTWindowPolicy
+
+    frames, _ = play(frame_stack=2, episodes=2)
+    spec = DataSpec.from_episodes(frame_episodes(frames, 2), "dot")
+    torch.manual_seed(0)
+    model = DecisionTransformer(model_config("dt", embed_dim=16, n_layer=2, context_len=3), spec).eval()
+    policy = DTWindowPolicy(model, 2)
+    slots = np.arange(2)
+    policy.reset(np.array([40.0, 10.0]), slots)
+    rng = np.random.default_rng(1)
+    seen, actions, rewards = [], [], []
+    for t in range(5):  # slides past the 3-step window
+        obs = rng.integers(0, 256, (2, 2, 36, 36), dtype=np.uint8)
+        reward = rng.random(2)
+        hidden_before = None if t == 0 else policy.obs.clone()
+        a = policy.act(obs, reward, slots)
+        seen.append(obs)
+        rewards.append(reward if t else np.zeros(2))
+        actions.append(a)
+        # the same decision from raw frames: the last K steps, returns decremented by the rewards received
+        k = min(t + 1, 3)
+        window = torch.as_tensor(np.stack(seen[-k:], 1))  # [2, k, 2, 36, 36]
+        rtg = np.array([40.0, 10.0]) - np.cumsum(np.stack(rewards), 0)  # [t + 1, 2]
+        past = torch.as_tensor(np.stack(actions[-k:], 1))
+        past[:, -1] = 0
+        logits = model.hidden_states(window, past, torch.as_tensor(rtg[-k:].T, dtype=torch.float32),
+                                     torch.arange(t + 1 - k, t + 1).expand(2, -1), torch.ones(2, k, dtype=torch.long),
+                                     last_only=True)
+        np.testing.assert_array_equal(a, model.env_action(logits[:, -1]).numpy())
+        assert hidden_before is None or torch.equal(policy.obs[:, -2], hidden_before[:, -1])  # kept, not recomputed

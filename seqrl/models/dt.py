@@ -64,10 +64,12 @@ class DecisionTransformer(HeadModel):
         actions: torch.Tensor,  # [B, K, act_dim] raw (or [B, K] int64)
         returns_to_go: torch.Tensor,  # [B, K] raw
         timesteps: torch.Tensor,  # [B, K] int64
+        states_embedded: bool = False,
     ) -> torch.Tensor:
-        """Embedded tokens R_1, s_1, a_1, R_2, ... with GPT-2's position bias.  -> [B, 3K, H]"""
+        """Embedded tokens R_1, s_1, a_1, R_2, ... with GPT-2's position bias.  -> [B, 3K, H]
+        states_embedded: `observations` are already embed_state's output [B, K, H] (a policy's cache)."""
         b, k = timesteps.shape
-        r, s, a = self._embedded(observations, actions, returns_to_go)  # each [B, K, H]
+        r, s, a = self._embedded(observations, actions, returns_to_go, states_embedded)  # each [B, K, H]
         time = self.embed_timestep(timesteps.clamp(0, self.spec.max_ep_len - 1))
         tokens = torch.stack([r + time, s + time, a + time], dim=2)  # [B, K, 3, H]
         # order lives in the mask and the timestep embedding: every token takes GPT-2's position 0 (a bias)
@@ -86,13 +88,19 @@ class DecisionTransformer(HeadModel):
         tokens = torch.stack([a + time[:, 0], r + time[:, 1], s + time[:, 1]], dim=1)
         return self.embed_ln(tokens) + self.gpt.wpe.weight[0]
 
-    def _embedded(self, observations: torch.Tensor, actions: torch.Tensor,
-                  returns_to_go: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def _embedded(self, observations: torch.Tensor, actions: torch.Tensor, returns_to_go: torch.Tensor,
+                  states_embedded: bool = False) -> tuple[torch.Tensor, ...]:
         """Return, state and action embeddings before the timestep: [..., H] each for inputs [..., dim]."""
-        s = self.embed_state(observations if self.spec.is_image else (observations - self.state_mean) / self.state_std)
+        s = observations if states_embedded else self.embed_states(observations)
         r = self.embed_return((returns_to_go / self.cfg.return_scale).unsqueeze(-1))
         a = self.embed_action(actions) if self.spec.discrete else self.embed_action(self.units.to_unit(actions))
         return r, s, a
+
+    def embed_states(self, observations: torch.Tensor) -> torch.Tensor:
+        """State embeddings [..., H] of raw observations [..., *input_shape] (vectors normalized first)."""
+        if self.spec.is_image:
+            return self.embed_state(observations)
+        return self.embed_state((observations - self.state_mean) / self.state_std)
 
     def hidden_states(
         self,
@@ -103,13 +111,15 @@ class DecisionTransformer(HeadModel):
         attention_mask: torch.Tensor,  # [B, K] 1 = valid
         last_only: bool = False,
         band: Optional[int] = None,
+        states_embedded: bool = False,
     ) -> torch.Tensor:
         """Output at each state token, the one that predicts a_t.  -> [B, K, H] (or [B, 1, H]: last_only)
 
         band: each token sees at most this many tokens back (causal_mask); default: the model's own (self.band).
+        states_embedded: observations are embed_states() of each step [B, K, H] (a policy's cache).
         """
         k = attention_mask.shape[1]
-        tokens = self.tokens(observations, actions, returns_to_go, timesteps)  # [B, 3K, H]
+        tokens = self.tokens(observations, actions, returns_to_go, timesteps, states_embedded)  # [B, 3K, H]
         allowed = causal_mask(attention_mask.repeat_interleave(3, dim=1), self.band if band is None else band)
         states = torch.arange(3 * k - 2 if last_only else 1, 3 * k, 3, device=tokens.device)  # s_t tokens
         return gpt2_forward(self.gpt, tokens, allowed, queries=states)
@@ -143,10 +153,12 @@ class DecisionTransformer(HeadModel):
         returns_to_go: torch.Tensor,  # [B, K]
         timesteps: torch.Tensor,  # [B, K]
         attention_mask: torch.Tensor,  # [B, K], the last step valid
+        states_embedded: bool = False,
     ) -> torch.Tensor:
-        """Action for the last step of each window: raw continuous [B, act_dim] or ints [B] (greedy)."""
+        """Action for the last step of each window: raw continuous [B, act_dim] or ints [B] (greedy).
+        states_embedded: observations are embed_states() of each step [B, K, H], kept by the policy."""
         return self.env_action(self.hidden_states(observations, actions, returns_to_go, timesteps, attention_mask,
-                                                  last_only=True)[:, -1])
+                                                  last_only=True, states_embedded=states_embedded)[:, -1])
 
     @torch.no_grad()
     def act_streaming(

@@ -45,13 +45,16 @@ def all_slots(slots: np.ndarray, num_envs: int) -> bool:
 
 
 class DTWindowPolicy:
-    """Batched DT rollout state: the last K steps of each env slot, kept as shifting tensors."""
+    """Batched DT rollout state: the last K steps of each env slot, kept as shifting tensors. For images the
+    window keeps each step's CNN embedding, computed once when the step arrives, instead of its frames."""
 
     def __init__(self, model: DecisionTransformer, num_envs: int):
         self.model = model.eval()
         self.n = num_envs
         spec, k = model.spec, model.cfg.context_len
-        self.obs = torch.zeros(num_envs, k, *spec.input_shape, dtype=torch.uint8 if spec.is_image else torch.float32)
+        self.embedded = spec.is_image  # the window holds state embeddings [num_envs, K, H], not images
+        self.obs = torch.zeros(num_envs, k, model.cfg.embed_dim) if self.embedded else torch.zeros(
+            num_envs, k, spec.obs_dim)
         self.actions = torch.zeros((num_envs, k), dtype=torch.int64) if spec.discrete else torch.zeros(
             num_envs, k, spec.act_dim)
         self.rtg = torch.zeros(num_envs, k)
@@ -78,13 +81,17 @@ class DTWindowPolicy:
         _, rtg = self.targets.step(last_reward, slots)
         for buf in self.buffers():  # the last K steps, shifted by one
             buf[s] = torch.roll(buf[s], -1, dims=1)
-        self.obs[s, -1] = torch.as_tensor(obs, dtype=self.obs.dtype)
+        dev = self.model.state_mean.device  # buffers live on the CPU; the model may not
+        step = observation_tensor(obs)
+        if self.embedded:
+            with torch.no_grad():
+                step = self.model.embed_states(step.to(dev)).cpu()
+        self.obs[s, -1] = step
         self.actions[s, -1] = 0
         self.rtg[s, -1] = rtg
         self.timesteps[s, -1] = torch.as_tensor(self.targets.t[slots])
         self.mask[s, -1] = 1
-        dev = self.model.state_mean.device  # buffers live on the CPU; the model may not
-        action = self.model.act(*(b[s].to(dev) for b in self.buffers())).cpu()
+        action = self.model.act(*(b[s].to(dev) for b in self.buffers()), states_embedded=self.embedded).cpu()
         self.actions[s, -1] = action.to(self.actions.dtype)
         self.targets.t[slots] += 1
         return action.numpy()
