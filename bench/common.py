@@ -45,6 +45,19 @@ def median_rate(fn: Callable[[], int], repeats: int) -> tuple[float, list[float]
     return statistics.median(rates), rates
 
 
+def optimizer_steps(model: torch.nn.Module, opt: torch.optim.Optimizer, batches: list, autocast: bool,
+                    params: Any = None, clip: float = 0.25) -> int:
+    """One training step per batch (forward under bf16 autocast or not, backward, clip, AdamW step) -> steps."""
+    for b in batches:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
+            loss = model(b).loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params if params is not None else model.parameters(), clip)
+        opt.step()
+    return len(batches)
+
+
 def gemm_gflops(n: int = 256, iters: int = 200) -> float:
     a, b = torch.randn(n, n), torch.randn(n, n)
     for _ in range(10):

@@ -20,7 +20,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from common import dt_forward_flops, gemm_gflops, machine, median_rate, peak_rss_mb, write_json  # noqa: E402
+from common import (  # noqa: E402
+    dt_forward_flops,
+    gemm_gflops,
+    machine,
+    median_rate,
+    optimizer_steps,
+    peak_rss_mb,
+    write_json,
+)
 
 from seqrl.data.episodes import Episodes  # noqa: E402
 from seqrl.data.spec import DataSpec  # noqa: E402
@@ -72,19 +80,8 @@ def main() -> None:
     model = DecisionTransformer(cfg, spec).train()
     opt = torch.optim.AdamW(param_groups(model, 1e-4), lr=1e-4)
 
-    def run(autocast: bool):
-        def go() -> int:
-            for b in batches:
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-                    loss = model(b).loss
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(model.parameters(), 0.25)
-                opt.step()
-            return len(batches)
-        return go
-
-    runs = {"fp32": run(False), "bf16": run(True)}
+    runs = {name: (lambda autocast=autocast: optimizer_steps(model, opt, batches, autocast))
+            for name, autocast in (("fp32", False), ("bf16", True))}
     for fn in runs.values():  # warm-up
         fn()
     rates: dict[str, list[float]] = {k: [] for k in runs}

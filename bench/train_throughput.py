@@ -23,6 +23,7 @@ from common import (  # noqa: E402
     hf_decision_transformer,
     machine,
     median_rate,
+    optimizer_steps,
     peak_rss_mb,
     write_json,
 )
@@ -72,17 +73,8 @@ def main() -> None:
     compiled = torch.compile(seqrl_model) if args.compile else None
 
     def run_seqrl(autocast: bool = False, compile_: bool = False):
-        def go() -> int:
-            opt, model = opts["seqrl"], compiled if compile_ else seqrl_model
-            for b in batches:
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-                    loss = model(b).loss
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(seqrl_model.parameters(), 0.25)
-                opt.step()
-            return len(batches)
-        return go
+        return lambda: optimizer_steps(compiled if compile_ else seqrl_model, opts["seqrl"], batches, autocast,
+                                       params=seqrl_model.parameters())
 
     def run_hf() -> int:
         opt = opts["hf"]
