@@ -28,10 +28,16 @@ from common import RESULTS, ROOT, merge_rows  # noqa: E402
 # as MuJoCo's, so the gym setting; Breakout's raw game score, unscaled, as the DT paper's Atari code)
 DATASETS = {
     "car-expert": ("seqrl/CarRacing-v0", "expert", 10, None, 900.0, 1000.0),
+    "car-noise0.2": ("seqrl/CarRacing-v0", "expert:0.2", 10, None, 900.0, 1000.0),
     "car-noise0.4": ("seqrl/CarRacing-v0", "expert:0.4", 10, None, 900.0, 1000.0),
+    "car-noise0.6": ("seqrl/CarRacing-v0", "expert:0.6", 10, None, 900.0, 1000.0),
     "car-noise0.8": ("seqrl/CarRacing-v0", "expert:0.8", 10, None, 900.0, 1000.0),
+    "car-random": ("seqrl/CarRacing-v0", "random", 5, None, 900.0, 1000.0),
+    "breakout-expert": ("seqrl/Breakout-v0", "expert", 40, 5000, 60.0, 1.0),
     "breakout-eps0.3": ("seqrl/Breakout-v0", "expert:0.3", 40, 5000, 60.0, 1.0),
+    "breakout-random": ("seqrl/Breakout-v0", "random", 20, 5000, 60.0, 1.0),
 }
+TRAINED = ("car-expert", "car-noise0.4", "car-noise0.8", "breakout-eps0.3")  # the cells of the quality table
 HEADS = {  # head -> seqrl train options (CPU-sized)
     "dt": ["--algo", "dt", "--context-len", "8", "--batch-size", "16", "--warmup-steps", "200", "--lr", "3e-4"],
     "bc": ["--algo", "bc", "--hidden-dim", "256", "--batch-size", "64"],
@@ -59,6 +65,23 @@ def dataset(name: str, data: Path) -> Path:
         run_logged(["collect", "--env", env, "--policy", policy, "--episodes", str(episodes), "--num-envs", "4",
                     "--seed", "0", "--out", str(path)], data / f"{name}.log")
     return path
+
+
+def write_dataset_table(data: Path, path: Path) -> None:
+    """Returns and sizes of every dataset of DATASETS collected in `data` (merged into `path`)."""
+    from seqrl.data.episodes import Episodes
+    from seqrl.files import write_atomic
+
+    table = json.loads(path.read_text()) if path.is_file() else {}
+    for name, (env, policy, *_) in DATASETS.items():
+        if (data / name).is_dir():
+            episodes = Episodes.load(data / name)
+            r = episodes.returns
+            table[name] = {"env_id": env, "behaviour": policy, "episodes": len(episodes),
+                           "transitions": int(episodes.lengths.sum()), "return_mean": float(r.mean()),
+                           "return_std": float(r.std()), "return_min": float(r.min()), "return_max": float(r.max()),
+                           "bytes": sum(f.stat().st_size for f in (data / name).rglob("*") if f.is_file())}
+    write_atomic(path, json.dumps(table, indent=2))
 
 
 def run_one(name: str, head: str, seed: int, steps: int, episodes: int, data: Path, work: Path) -> dict:
@@ -92,7 +115,7 @@ def run_one(name: str, head: str, seed: int, steps: int, episodes: int, data: Pa
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", nargs="+", default=list(DATASETS), choices=list(DATASETS))
+    ap.add_argument("--only", nargs="+", default=list(TRAINED), choices=list(DATASETS))
     ap.add_argument("--heads", nargs="+", default=list(HEADS), choices=list(HEADS))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--steps", type=int, default=1500)
@@ -101,11 +124,13 @@ def main() -> None:
     ap.add_argument("--data", default=str(ROOT / "data" / "bench-pixels"))
     ap.add_argument("--work", default=str(ROOT / "models" / "bench-pixels"))
     ap.add_argument("--json", default=str(RESULTS / "pixel_quality.json"))
+    ap.add_argument("--datasets-json", default=str(RESULTS / "pixel_datasets.json"))
     args = ap.parse_args()
     data, work = Path(args.data), Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     for name in args.only:  # collect first, one at a time (the runs below share the datasets)
         dataset(name, data)
+    write_dataset_table(data, Path(args.datasets_json))
     cells = [(d, h, s) for d in args.only for h in args.heads for s in args.seeds
              if not (h == "bc10" and DATASETS[d][0] != "seqrl/CarRacing-v0")]
     written = Lock()

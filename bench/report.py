@@ -1,6 +1,6 @@
 """Regenerate the result tables from bench/results/*.json (no hand-typed numbers).
 
-    python bench/report.py     # the full tables in docs/results.md, the summary table in README.md
+    python bench/report.py     # the full tables in docs/results.md and docs/pixels.md, the summary table in README.md
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from common import RESULTS, ROOT, train_minutes  # noqa: E402
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 SUMMARY_START, SUMMARY_END = "<!-- summary:start -->", "<!-- summary:end -->"
+PIXELS_START, PIXELS_END = "<!-- pixels:start -->", "<!-- pixels:end -->"
 SUMMARY_HEADS = {"bc": "BC", "bc10": "10%BC", "rvs-r": "RvS-R", "dt": "DT", "tt": "TT", "hf-dt": "peer: HF DT"}
 
 
@@ -262,6 +263,46 @@ def summary_table(q: dict) -> list[str]:
     return out + ["", "(seeds, training steps) in brackets."]
 
 
+def pixel_sections(datasets: dict | None, quality: dict | None, speed: dict | None) -> list[str]:
+    """docs/pixels.md's figures: the datasets' returns per behaviour, the quality table, the training speed."""
+    out = [""]
+    if datasets:
+        out += ["### Datasets", "", "`python bench/pixel_quality.py` collects them (`seqrl collect`, seed 0); "
+                "return per episode:", "", "| dataset | env | behaviour | episodes | transitions | return mean +/- std "
+                "| min .. max | bytes per transition |", "|---|---|---|---|---|---|---|---|"]
+        for name, d in datasets.items():
+            out.append(f"| {name} | {d['env_id']} | {d['behaviour']} | {d['episodes']} | {d['transitions']} | "
+                       f"{d['return_mean']:.1f} +/- {d['return_std']:.1f} | {d['return_min']:.1f} .. "
+                       f"{d['return_max']:.1f} | {d['bytes'] / d['transitions']:.0f} |")
+        out.append("")
+    if quality:
+        commands = sorted({display_command(r["command"]) for r in quality["rows"]})
+        out += ["### Quality", "", f"{', '.join(f'`{c}`' for c in commands)} ({fmt_machine(quality['machine'])}): "
+                "the last model, 10 episodes on fixed seeds (1000...), mean +/- std over the episodes of one "
+                "training seed; DT commanded with the target shown.", "",
+                "| dataset | head | steps | target | return mean +/- std | human-normalized | train min |",
+                "|---|---|---|---|---|---|---|"]
+        for r in quality["rows"]:
+            norm = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
+            target = f"{r['target']:g}" if r["head"] == "dt" else "-"
+            out.append(f"| {r['dataset']} | {SUMMARY_HEADS.get(r['head'], r['head'])} | {r['steps']} | {target} | "
+                       f"{r['mean_return']:.1f} +/- {r['std_return']:.1f} | {norm} | {r['train_seconds'] / 60:.0f} |")
+        out.append("")
+    if speed:
+        out += ["### Training speed", "", f"`python bench/pixel_train_throughput.py` ({fmt_machine(speed['machine'])},"
+                f" {speed['threads']} thread): batch {speed['batch_size']} x context {speed['context_len']} stacks of "
+                f"{'x'.join(map(str, speed['frame']))}, {speed['gflop_per_step']:.1f} GFLOP per step "
+                f"({100 * speed['cnn_share_of_flops']:.0f}% in the CNN), 256x256 GEMM "
+                f"{speed['gemm_256_gflops']:.0f} GFLOP/s in the same run:", "",
+                "| precision | steps/s | GFLOP/s | share of GEMM |", "|---|---|---|---|"]
+        for k, v in speed["steps_per_s"].items():
+            g = speed["achieved_gflops"][k]
+            out.append(f"| {k} | {v:.2f} | {g:.1f} | {100 * g / speed['gemm_256_gflops']:.0f}% |")
+        out += ["", f"{speed['bytes_per_transition']} bytes per stored transition (whole stacks: "
+                f"{speed['bytes_per_transition_stacks_stored']}); peak RSS {speed['peak_rss_mb']:.0f} MB.", ""]
+    return out
+
+
 def replace_block(path: Path, start: str, end: str, lines: list[str]) -> None:
     text = path.read_text()
     if start not in text or end not in text:
@@ -288,7 +329,9 @@ def main() -> None:
     replace_block(ROOT / "docs" / "results.md", START, END, lines)
     if q:
         replace_block(ROOT / "README.md", SUMMARY_START, SUMMARY_END, summary_table(q))
-    print("docs/results.md and README.md results updated")
+    replace_block(ROOT / "docs" / "pixels.md", PIXELS_START, PIXELS_END,
+                  pixel_sections(load("pixel_datasets"), load("pixel_quality"), load("pixel_train_throughput")))
+    print("docs/results.md, docs/pixels.md and README.md results updated")
 
 
 if __name__ == "__main__":
