@@ -214,6 +214,20 @@ CASES: dict[str, tuple[Case, str]] = {
                         "NaN or inf"),
     "hdf5 1-D observations": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", observations=np.zeros(6, np.float32))),
                               "seqrl takes a vector [obs_dim] or an image"),
+    "hdf5 float images": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", observations=np.zeros((6, 36, 36),
+                                                                                                np.float32))),
+                          "holds images of per-step shape (36, 36) as float32; image observations must be uint8"),
+    "hdf5 video observations": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", observations=np.zeros(
+        (6, 2, 3, 36, 36), np.uint8))), "per-step shape (2, 3, 36, 36); seqrl takes a vector [obs_dim] or an image"),
+    "tt on images": (lambda w, d: train(["--dataset", write_hdf5(d / "a.hdf5", observations=np.zeros(
+        (6, 36, 36), np.uint8)), "--algo", "tt"], d), "--algo tt makes one token per observation dimension"),
+    "linear encoder on images": (lambda w, d: train(["--dataset", write_hdf5(d / "a.hdf5", observations=np.zeros(
+        (6, 36, 36), np.uint8)), "--encoder", "linear", *TINY], d), "--encoder linear takes vector observations"),
+    "cnn on vectors": (lambda w, d: train_good(w, d, "--encoder", "nature_cnn"),
+                       "--encoder nature_cnn needs image observations"),
+    "unknown encoder": (lambda w, d: train_good(w, d, "--encoder", "resnet"), "--encoder must be one of"),
+    "images too small for the cnn": (lambda w, d: train(["--dataset", write_hdf5(d / "a.hdf5", observations=np.zeros(
+        (6, 20, 20), np.uint8)), *TINY], d), "too small for the Nature CNN"),
     "hdf5 zero rows": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", n=0, terminals=np.zeros(0, bool))),
                        "a.hdf5"),
     "hdf5 string rewards": (lambda w, d: data_info(write_hdf5(d / "a.hdf5", rewards=np.array([b"x"] * 6))),
