@@ -250,3 +250,11 @@ def test_the_window_policy_caches_each_steps_embedding_and_acts_as_the_full_wind
                                      last_only=True)
         np.testing.assert_array_equal(a, model.env_action(logits[:, -1]).numpy())
         assert hidden_before is None or torch.equal(policy.obs[:, -2], hidden_before[:, -1])  # kept, not recomputed
+
+
+def test_relabelling_refuses_images():
+    from seqrl.diagnostics.relabel import relabel
+
+    frames, _ = play(frame_stack=2, episodes=2)
+    with pytest.raises(SeqrlError, match=r"--relabel esper models vector observations; this dataset has images"):
+        relabel(frame_episodes(frames, 2), "esper")

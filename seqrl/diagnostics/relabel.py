@@ -24,6 +24,7 @@ from torch import nn
 
 from seqrl.data.episodes import Episodes
 from seqrl.data.targets import returns_to_go
+from seqrl.errors import SeqrlError
 
 
 @dataclass(frozen=True)
@@ -226,6 +227,10 @@ def relabel_esper(data: Episodes, cfg: EsperConfig = EsperConfig(), seed: int = 
 
 
 def relabel(data: Episodes, method: str, seed: int = 0) -> Episodes:
+    """Episodes with returns-to-go relabelled by `method` (expected | esper); vector observations only."""
+    if data.episodes[0]["observations"].ndim > 2:
+        raise SeqrlError(f"--relabel {method} models vector observations; this dataset has images of shape "
+                         f"{data.episodes[0]['observations'].shape[1:]}")
     if method == "expected":
         return relabel_expected(data, seed)
     if method == "esper":
