@@ -14,9 +14,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, ROOT, train_minutes  # noqa: E402
 
+from seqrl.data.scores import normalized_score, reference_returns  # noqa: E402
+
 START, END = "<!-- results:start -->", "<!-- results:end -->"
 SUMMARY_START, SUMMARY_END = "<!-- summary:start -->", "<!-- summary:end -->"
 PIXELS_START, PIXELS_END = "<!-- pixels:start -->", "<!-- pixels:end -->"
+PIXEL_SWEEPS = {  # bench/results/<name>/sweep.json -> the command that made it (models from bench/pixel_quality.py)
+    "sweep-dt-car-noise0.4": "seqrl sweep models/bench-pixels/car-noise0.4-dt-s0-1500 --targets 0 100 200 400 "
+                             "--episodes 3 --seed 2000",
+    "sweep-dt-breakout-eps0.3": "seqrl sweep models/bench-pixels/breakout-eps0.3-dt-s0-1500 --target-range 5 45 5 "
+                                "--episodes 4 --seed 2000 --max-episode-steps 5000",
+}
 SUMMARY_HEADS = {"bc": "BC", "bc10": "10%BC", "rvs-r": "RvS-R", "dt": "DT", "tt": "TT", "hf-dt": "peer: HF DT"}
 
 
@@ -283,11 +291,23 @@ def pixel_sections(datasets: dict | None, quality: dict | None, speed: dict | No
                 "| dataset | head | steps | target | return mean +/- std | human-normalized | train min |",
                 "|---|---|---|---|---|---|---|"]
         for r in quality["rows"]:
-            norm = "-" if r.get("normalized_score") is None else f"{r['normalized_score']:.1f}"
+            score = r.get("normalized_score")
+            if score is None:  # data collected before seqrl knew the game's references: the same formula
+                score = normalized_score(r["mean_return"], *reference_returns(r["env_id"]))
+            norm = "-" if score is None else f"{score:.1f}"
             target = f"{r['target']:g}" if r["head"] == "dt" else "-"
             out.append(f"| {r['dataset']} | {SUMMARY_HEADS.get(r['head'], r['head'])} | {r['steps']} | {target} | "
                        f"{r['mean_return']:.1f} +/- {r['std_return']:.1f} | {norm} | {r['train_seconds'] / 60:.0f} |")
         out.append("")
+    for name, command in PIXEL_SWEEPS.items():
+        sweep = load(f"{name}/sweep")
+        if sweep:
+            out += [f"### Sweep: {name}", "", f"`{command}`, the DT above ({sweep['env_id']}; the data's "
+                    f"returns span {sweep['data_return_min']:.1f} .. {sweep['data_return_max']:.1f}):", "",
+                    "| commanded | achieved mean +/- std | episodes |", "|---|---|---|",
+                    *[f"| {r['target']:g} | {r['mean']:.1f} +/- {r['std']:.1f} | {r['episodes']} |"
+                      for r in sweep["rows"]],
+                    "", f"![{name}](../bench/results/{name}/sweep.png)", ""]
     if speed:
         out += ["### Training speed", "", f"`python bench/pixel_train_throughput.py` ({fmt_machine(speed['machine'])},"
                 f" {speed['threads']} thread): batch {speed['batch_size']} x context {speed['context_len']} stacks of "
