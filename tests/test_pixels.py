@@ -258,3 +258,30 @@ def test_relabelling_refuses_images():
     frames, _ = play(frame_stack=2, episodes=2)
     with pytest.raises(SeqrlError, match=r"--relabel esper models vector observations; this dataset has images"):
         relabel(frame_episodes(frames, 2), "esper")
+
+
+def test_bc_learns_state_dependent_actions_from_pixels():
+    """BC fits a pixel-dependent action. Its CNN ends in ReLU, the Nature DQN's hidden layer: with tanh there,
+    BC on the CarRacing data (lr 1e-3) saturated every feature at +/-1 and predicted the data's mean action in
+    every state, which this small case does not reproduce, so the choice is asserted directly."""
+    from seqrl.models.rvs import RvSModel
+
+    frames, _ = play(frame_stack=2, episodes=4)
+    data = frame_episodes(frames, 2)
+    for ep in data.episodes:  # the action is the dot's side: left half -> 2 (right), right half -> 0
+        x = np.array([f[18].nonzero()[0].mean() for f in ep["observations"]])
+        ep["actions"] = np.where(x < 18, 2, 0)
+    spec = DataSpec.from_episodes(data, "dot")
+    torch.manual_seed(0)
+    model = RvSModel(model_config("bc", hidden_dim=32), spec)
+    assert isinstance(model.encoder.output, torch.nn.ReLU)
+    flat = FlatEpisodes(data)
+    batch = flat.windows(torch.arange(len(flat)), 1)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    for _ in range(60):
+        loss = model(batch).loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    accuracy = (model.act(batch.observations[:, -1], None) == batch.actions[:, -1]).float().mean()
+    assert accuracy > 0.9

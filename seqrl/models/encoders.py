@@ -30,10 +30,15 @@ def image_channels(input_shape: tuple[int, ...]) -> tuple[int, int, int, bool]:
     return c, h, w, False
 
 
-class NatureCNN(nn.Module):
-    """uint8 images [..., *input_shape] -> features [..., out_dim]: three ReLU convolutions, a linear layer, tanh."""
+OUTPUT_ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU}  # DT's token (its paper's Atari code); DQN's features
 
-    def __init__(self, input_shape: tuple[int, ...], out_dim: int):
+
+class NatureCNN(nn.Module):
+    """uint8 images [..., *input_shape] -> features [..., out_dim]: three ReLU convolutions, a linear layer and
+    `output` (tanh bounds a transformer token, as the DT paper's Atari encoder; relu: the Nature DQN's hidden
+    layer, for an MLP head)."""
+
+    def __init__(self, input_shape: tuple[int, ...], out_dim: int, output: str = "tanh"):
         super().__init__()
         self.input_shape = tuple(input_shape)
         channels, height, width, self.channels_last = image_channels(self.input_shape)
@@ -47,6 +52,7 @@ class NatureCNN(nn.Module):
             channels, height, width = out_channels, (height - kernel) // stride + 1, (width - kernel) // stride + 1
         self.convs = nn.Sequential(*layers)
         self.linear = nn.Linear(channels * height * width, out_dim)
+        self.output = OUTPUT_ACTIVATIONS[output]()
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:  # [..., *input_shape] uint8
         lead = images.shape[: images.ndim - len(self.input_shape)]
@@ -56,7 +62,7 @@ class NatureCNN(nn.Module):
         elif x.ndim == 3:
             x = x.unsqueeze(1)
         features = self.convs(x).flatten(1)
-        return torch.tanh(self.linear(features)).reshape(*lead, -1)
+        return self.output(self.linear(features)).reshape(*lead, -1)
 
 
 def encoder_kind(encoder: str, spec: DataSpec) -> str:

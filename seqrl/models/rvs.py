@@ -35,8 +35,8 @@ class RvSModel(HeadModel):
         self.register_buffer("state_mean", torch.from_numpy(mean), persistent=False)
         self.register_buffer("state_std", torch.from_numpy(std), persistent=False)
         # images go through the CNN to hidden_dim features; vectors enter the MLP normalized
-        self.encoder = NatureCNN(spec.input_shape, cfg.hidden_dim) if encoder_kind(cfg.encoder, spec) == \
-            "nature_cnn" else None
+        self.encoder = NatureCNN(spec.input_shape, cfg.hidden_dim, output="relu") if encoder_kind(
+            cfg.encoder, spec) == "nature_cnn" else None
         if spec.is_image and cfg.conditioning == "goal" and not spec.goal_dim:
             raise SeqrlError("rvs-g on image observations needs the env's goal vectors (achieved_goal / "
                              "desired_goal in the data); an image is not a goal")
