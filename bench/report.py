@@ -52,13 +52,13 @@ HEAD_LABELS = {
 
 
 def display_command(command: str) -> str:
-    """The command without --work/--json, which only say where a run kept its files."""
+    """The command without --work/--json/--data/--datasets-json, which only say where a run kept its files."""
     words, out = command.split(), []
     skip = False
     for w in words:
         if skip:
             skip = False
-        elif w in ("--work", "--json"):
+        elif w in ("--work", "--json", "--data", "--datasets-json"):
             skip = True
         else:
             out.append(w)
