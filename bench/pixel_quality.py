@@ -23,6 +23,7 @@ from threading import Lock
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, ROOT, merge_rows  # noqa: E402
+from quality import logged_train_seconds  # noqa: E402
 
 # name -> (env, policy, episodes, eval episode cap, DT's target, DT's return scale: CarRacing's returns are ~1000
 # as MuJoCo's, so the gym setting; Breakout's raw game score, unscaled, as the DT paper's Atari code)
@@ -97,7 +98,7 @@ def run_one(name: str, head: str, seed: int, steps: int, episodes: int, data: Pa
         train_cpu = run_logged(["train", "--dataset", str(path), "--out", str(out), "--seed", str(seed), "--steps",
                                 str(steps), "--threads", "1", "--log-every", "100", "--checkpoint-every", str(steps),
                                 "--resume", *HEADS[head], *scale], work / f"{out.name}.train.log")
-    train_s = time.perf_counter() - t0
+    train_s = time.perf_counter() - t0 if train_cpu is not None else logged_train_seconds(out / "metrics.jsonl")
     target = DATASETS[name][4] if head == "dt" else 0.0
     t0 = time.perf_counter()
     run_logged(["eval", str(out), "--target", str(target), "--episodes", str(episodes), "--seed", "1000",
