@@ -285,3 +285,19 @@ def test_bc_learns_state_dependent_actions_from_pixels():
         opt.step()
     accuracy = (model.act(batch.observations[:, -1], None) == batch.actions[:, -1]).float().mean()
     assert accuracy > 0.9
+
+
+def test_minari_export_of_frames_writes_the_envs_stacks(tmp_path, monkeypatch):
+    import minari
+
+    from seqrl.data.importers import load_source
+    from seqrl.data.sharing import export_minari
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    _, data = collect(DOT, "expert", 2, out=str(tmp_path / "dot"), num_envs=2)
+    export_minari(Episodes.load(tmp_path / "dot"), "seqrl/dot/test-v0")
+    episode = next(iter(minari.load_dataset("seqrl/dot/test-v0").iterate_episodes()))
+    assert episode.observations.shape == (51, 2, 36, 36) and episode.observations.dtype == np.uint8
+    back = load_source("seqrl/dot/test-v0")
+    for a, b in zip(data.episodes, back.episodes):  # whole stacks come back, as the env gives them
+        np.testing.assert_array_equal(b["observations"], stack_frames(a["observations"], 2))

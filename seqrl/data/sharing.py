@@ -24,6 +24,7 @@ from seqrl.data.episodes import (
     validate,
 )
 from seqrl.data.scores import normalized_score
+from seqrl.envs import make_env
 from seqrl.errors import SeqrlError
 from seqrl.files import read_json_object
 
@@ -112,7 +113,6 @@ def dataset_card(data: Episodes, repo_id: str) -> str:
 def export_minari(data: Episodes, dataset_id: str) -> Any:
     """Write `data` as a local Minari dataset (Minari's T+1 observations from each episode's final
     observation, never invented); -> the MinariDataset."""
-    import gymnasium as gym
     import minari
     from minari.data_collector import EpisodeBuffer
 
@@ -135,10 +135,7 @@ def export_minari(data: Episodes, dataset_id: str) -> Any:
                for e in data.episodes]
     refs = {"ref_min_score": data.metadata["ref_min_return"], "ref_max_score": data.metadata["ref_max_return"]} if (
         data.metadata.get("ref_min_return") is not None) else {}
-    try:
-        env = gym.make(env_id, **data.metadata.get("env_kwargs", {}))
-    except gym.error.Error as e:
-        raise SeqrlError(f"cannot make env {env_id!r} for the Minari dataset: {e}") from None
+    env = make_env(env_id, data.metadata.get("env_kwargs", {}))  # seqrl's own envs registered too
     try:
         return minari.create_dataset_from_buffers(dataset_id, buffers, env=env.spec, algorithm_name="seqrl",
                                                   description=str(data.metadata.get("source", "")), **refs)
