@@ -199,7 +199,7 @@ def array_feature(shape: tuple[int, ...], dtype: str, first: Optional[int] = Non
     return kinds[len(shape)](shape=(first, *shape), dtype=dtype)
 
 
-def is_image(key: str, value: Any) -> bool:
+def is_image_field(key: str, value: Any) -> bool:
     """An image field of a stored episode: integer observations with 2+ dimensions per step (a final
     observation: 2+ dimensions)."""
     a = np.asarray(value)
@@ -210,8 +210,8 @@ def is_image(key: str, value: Any) -> bool:
 def episode_arrays(row: dict[str, Any]) -> dict[str, np.ndarray]:
     """One stored episode's fields (arrays or nested lists) as numpy arrays in the schema's dtypes (images
     stay uint8)."""
-    ep = {k: np.asarray(v, dtype=FIELD_DTYPES.get(k)) for k, v in row.items() if not is_image(k, v)}
-    ep.update({k: np.asarray(v).astype(np.uint8) for k, v in row.items() if is_image(k, v)})
+    ep = {k: np.asarray(v, dtype=FIELD_DTYPES.get(k)) for k, v in row.items() if not is_image_field(k, v)}
+    ep.update({k: np.asarray(v).astype(np.uint8) for k, v in row.items() if is_image_field(k, v)})
     if ep["actions"].dtype.kind == "f":
         ep["actions"] = ep["actions"].astype(np.float32)
     return ep

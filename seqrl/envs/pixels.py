@@ -33,9 +33,20 @@ def frame_stack_of(env: gym.Env) -> int:
     return 1
 
 
+def check_preprocessing(least: int = 1, **counts: Any) -> None:
+    """One-line error for a preprocessing kwarg (from --env-kwargs) that is not an integer >= `least`."""
+    for name, value in counts.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise SeqrlError(f"--env-kwargs {name} must be an integer >= {least}; got {value!r}")
+
+
 def make_atari(game: str, frame_stack: int = 4, screen_size: int = 84, frame_skip: int = 4, noop_max: int = 30,
                repeat_action_probability: float = 0.25, render_mode: Optional[str] = None) -> gym.Env:
     """An Atari game from pixels, preprocessed as DQN and the DT paper do. Actions: the game's minimal set."""
+    check_preprocessing(frame_stack=frame_stack, screen_size=screen_size, frame_skip=frame_skip)
+    check_preprocessing(0, noop_max=noop_max)
+    if not 0 <= repeat_action_probability <= 1:  # NaN fails this too
+        raise SeqrlError(f"--env-kwargs repeat_action_probability must be in [0, 1]; got {repeat_action_probability}")
     try:
         from ale_py.env import AtariEnv
     except ImportError:
@@ -52,6 +63,7 @@ def make_atari(game: str, frame_stack: int = 4, screen_size: int = 84, frame_ski
 def make_car_racing(frame_stack: int = 4, screen_size: int = 84, grayscale: bool = True,
                     render_mode: Optional[str] = None, **car_kwargs: Any) -> gym.Env:
     """CarRacing-v3 (continuous steering, gas, brake) from state pixels, grayscale, resized and stacked."""
+    check_preprocessing(frame_stack=frame_stack, screen_size=screen_size)
     try:
         from gymnasium.envs.box2d.car_racing import CarRacing
     except ImportError:
@@ -108,6 +120,7 @@ class PixelDotEnv(gym.Env):
 
 
 def make_pixel_dot(frame_stack: int = 2, continuous: bool = False, render_mode: Optional[str] = None) -> gym.Env:
+    check_preprocessing(frame_stack=frame_stack)
     env: gym.Env = PixelDotEnv(continuous, render_mode)
     return gym.wrappers.FrameStackObservation(env, frame_stack) if frame_stack > 1 else env
 

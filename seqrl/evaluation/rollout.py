@@ -59,8 +59,7 @@ class Recorder:
 
     def finish(self, episode: int, obs: tuple) -> None:
         """obs: (observation, achieved_goal, desired_goal) after the episode's last step."""
-        final = obs[0][-1] if self.frame_stack > 1 else obs[0]
-        self.final[episode] = final if final.dtype == np.uint8 else np.asarray(final, np.float32)
+        self.final[episode] = obs[0][-1] if self.frame_stack > 1 else obs[0]  # float32 vector or uint8 frame
 
     def episodes(self) -> list[dict[str, np.ndarray]]:
         out = []

@@ -6,6 +6,7 @@ All implement the Policy interface, so collection is a recorded rollout.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Callable, Optional
 
 import numpy as np
@@ -71,7 +72,7 @@ def make_behaviour_policy(spec: str, env_id: str, envs: list[Any], seed: int,
             noise = float(arg) if arg else 0.0
         except ValueError:
             raise SeqrlError(f"--policy expert:NOISE_STD needs a number, got {arg!r}") from None
-        if noise < 0 or (hasattr(space, "n") and noise > 1):
+        if not math.isfinite(noise) or noise < 0 or (hasattr(space, "n") and noise > 1):
             raise SeqrlError(f"--policy expert:NOISE_STD must be >= 0 (and <= 1, a probability, for discrete "
                              f"actions); got {noise}")
         if expert_gain <= 0:
