@@ -106,15 +106,17 @@ def test_training_forward_drops_and_repeats():
 
 @pytest.mark.parametrize("batch", [1, 7])
 def test_dropped_attention_equals_the_plain_expression(batch, monkeypatch):
-    """The values and gradients (bitwise) of softmax(mask(q k^T s)) with `dropout` @ v, also split in chunks."""
+    """The values and gradients of softmax(mask(q k^T s)) with `dropout` @ v, also split in chunks: the same
+    dropout draws, and the arithmetic up to rounding (the scale and 1/(1-p) are applied to smaller tensors)."""
     import seqrl.models.backbone as backbone
     from seqrl.models.backbone import DroppedAttention
 
-    monkeypatch.setattr(backbone, "ATTENTION_CHUNK_BYTES", 3 * 2 * 24 * 24 * 4)  # 3 rows per chunk
+    monkeypatch.setattr(backbone, "ATTENTION_CHUNK_BYTES", 3 * 2 * 9 * 24 * 8)  # 3 rows per chunk
     torch.manual_seed(0)
-    q, k, v = (torch.randn(batch, 2, 24, 8, requires_grad=True) for _ in range(3))
-    allowed = causal_mask((torch.rand(batch, 24) > 0.2).long())
-    grad = torch.randn(batch, 2, 24, 8)
+    q = torch.randn(batch, 2, 9, 8, dtype=torch.float64, requires_grad=True)  # 9 of the 24 positions ask
+    k, v = (torch.randn(batch, 2, 24, 8, dtype=torch.float64, requires_grad=True) for _ in range(2))
+    allowed = causal_mask((torch.rand(batch, 24) > 0.2).long())[:, :, 15:]
+    grad = torch.randn(batch, 2, 9, 8, dtype=torch.float64)
     torch.manual_seed(3)
     scores = (q @ k.transpose(-1, -2)) * 0.35
     weights = scores.masked_fill(~allowed, torch.finfo(scores.dtype).min).softmax(-1)
@@ -126,10 +128,59 @@ def test_dropped_attention_equals_the_plain_expression(batch, monkeypatch):
     torch.manual_seed(3)
     ours = DroppedAttention.apply(q, k, v, allowed, 0.1, 0.35)
     ours.backward(grad)
-    assert torch.equal(ours, plain)
+    torch.testing.assert_close(ours, plain, rtol=1e-12, atol=1e-12)
     for w, x in zip(want, (q, k, v)):
-        assert torch.equal(x.grad, w)
+        torch.testing.assert_close(x.grad, w, rtol=1e-12, atol=1e-12)
     after_ours = torch.get_rng_state()
     torch.manual_seed(3)
     dropout(weights, 0.1, True)
     assert torch.equal(after_ours, torch.get_rng_state())  # the same random draws, so resumed runs repeat
+    assert not torch.allclose(ours, weights @ v)  # dropout was applied
+
+
+def test_dropped_attention_keeps_bf16_inputs_under_autocast():
+    """Under CPU autocast the attention runs in its inputs' dtype, forward and backward, close to fp32."""
+    from seqrl.models.backbone import DroppedAttention
+
+    torch.manual_seed(0)
+    q, k, v = (torch.randn(2, 2, 16, 8) for _ in range(3))
+    allowed = causal_mask(torch.ones(2, 16, dtype=torch.long))
+    low = [x.bfloat16().requires_grad_() for x in (q, k, v)]
+    torch.manual_seed(1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = DroppedAttention.apply(*low, allowed, 0.1, 0.35)
+    out.float().sum().backward()
+    full = [x.clone().requires_grad_() for x in (q, k, v)]
+    torch.manual_seed(1)
+    ref = DroppedAttention.apply(*full, allowed, 0.1, 0.35)
+    ref.sum().backward()
+    assert out.dtype == torch.bfloat16 and all(x.grad.dtype == torch.bfloat16 for x in low)
+    torch.testing.assert_close(out.float(), ref, rtol=0.05, atol=0.05)
+    for a, b in zip(low, full):
+        torch.testing.assert_close(a.grad.float(), b.grad, rtol=0.05, atol=0.1)
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_recomputed_mlp_equals_the_plain_forward_and_backward(bf16, monkeypatch):
+    """gpt2_forward(recompute_mlp=True) in training: the same outputs and dropout draws as without, and the
+    same gradients up to the order in which the chunks' weight gradients are summed (3 chunks here)."""
+    import seqrl.models.backbone as backbone
+
+    monkeypatch.setattr(backbone, "MLP_CHUNK_ROWS", 10)  # 2 x 12 tokens -> chunks of 10, 10, 4
+    x = torch.randn(2, 12, 16)
+    allowed = causal_mask(torch.ones(2, 12, dtype=torch.long))
+    results = []
+    for recompute in (False, True):
+        gpt = _model(dropout_p=0.1).train()
+        torch.manual_seed(7)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = gpt2_forward(gpt, x, allowed, recompute_mlp=recompute)
+        out.float().square().sum().backward()
+        results.append((out, {n: p.grad for n, p in gpt.named_parameters() if p.grad is not None},
+                        torch.get_rng_state()))
+    (plain, plain_grads, plain_rng), (ours, our_grads, our_rng) = results
+    assert torch.equal(ours, plain) and torch.equal(our_rng, plain_rng)
+    assert plain_grads.keys() == our_grads.keys() and any("c_fc" in n for n in our_grads)
+    tol = {"rtol": 2e-2, "atol": 2e-2} if bf16 else {"rtol": 1e-5, "atol": 1e-5}
+    for name, grad in plain_grads.items():
+        torch.testing.assert_close(our_grads[name], grad, **tol, msg=name)

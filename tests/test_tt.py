@@ -224,3 +224,34 @@ def test_beam_scores_rewards_and_values_in_their_slots():
     plan = beam_plan(stub, prefix, first, settings, [np.random.default_rng(e) for e in range(2)], use_cache=False)
     assert plan.shape == (2, 2 * 4 - 1)
     assert plan[:, 0].tolist() == [4, 4] and plan[:, 1].tolist() == [4, 4]  # best action and its reward bin
+
+
+def test_training_loss_and_gradients_match_the_plain_autograd_implementation(synthetic, monkeypatch):
+    """TT's training step (chunked attention with dropout and a hand-written backward, recomputed MLP)
+    gives the loss and gradients of the plain autograd expressions it replaced, with the same dropout draws."""
+    import seqrl.models.backbone as backbone
+
+    def plain_attention(q, k, v, allowed, p, scale):  # the expression DroppedAttention computes
+        scores = (q @ k.transpose(-1, -2)) * scale
+        weights = scores.masked_fill(~allowed, torch.finfo(scores.dtype).min).softmax(-1)
+        return backbone.dropout(weights, p, True) @ v
+
+    cfg = dataclasses.replace(SMALL, attn_dropout=0.1, dropout=0.1)
+    batch = WindowSampler(FlatEpisodes(synthetic, discount=cfg.discount, termination_penalty=cfg.termination_penalty),
+                          4, 16, seed=1).sample()
+    runs = []
+    for fast in (True, False):
+        with monkeypatch.context() as patch:
+            if not fast:
+                patch.setattr(backbone.DroppedAttention, "apply", plain_attention)
+            model, _ = make_model(synthetic, dataclasses.replace(cfg, recompute_mlp=fast))
+            model.train()
+            torch.manual_seed(3)
+            loss = model(batch).loss
+            loss.backward()
+            runs.append((loss.detach(), {n: p.grad for n, p in model.named_parameters() if p.grad is not None}))
+    (fast_loss, fast_grads), (plain_loss, plain_grads) = runs
+    torch.testing.assert_close(fast_loss, plain_loss, rtol=1e-6, atol=1e-6)
+    assert fast_grads.keys() == plain_grads.keys()
+    for name, grad in plain_grads.items():
+        torch.testing.assert_close(fast_grads[name], grad, rtol=1e-4, atol=1e-6, msg=name)

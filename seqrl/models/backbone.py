@@ -46,15 +46,20 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """
     if not training or p == 0:
         return x
-    return x * dropout_keep(x.shape, p, x.device).to(x.dtype).mul_(dropout_scale(p))
+    return x.masked_fill(dropout_drop(x.shape, p, x.device), 0).mul_(dropout_scale(p))
 
 
 def dropout_keep(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
     """The bool keep mask of `dropout` for a tensor of `shape`: the random draws `dropout` makes."""
+    return ~dropout_drop(shape, p, device)
+
+
+def dropout_drop(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
+    """The bool mask of the elements `dropout` zeroes (True = dropped), from the same draws as dropout_keep."""
     numel = int(np.prod(shape))
     words = torch.empty((numel + 3) // 4, dtype=torch.int64, device=device).random_(-2**63, 2**63 - 1)
     lanes = words.view(torch.int16)[:numel].view(shape)  # uniform on [-2**15, 2**15)
-    return lanes >= round(p * DROPOUT_LANES) - DROPOUT_LANES // 2
+    return lanes < round(p * DROPOUT_LANES) - DROPOUT_LANES // 2
 
 
 def dropout_scale(p: float) -> float:
@@ -66,52 +71,114 @@ ATTENTION_CHUNK_BYTES = 4 << 20  # DroppedAttention works on this many bytes of 
 
 
 class DroppedAttention(torch.autograd.Function):
-    """softmax(mask(q k^T * scale)) with dropout (`dropout`'s bits and rate), @ v: the values and gradients of
-    the plain expression, without keeping [B, heads, Lq, Lk] float tensors for the backward pass.
+    """softmax(mask(q k^T * scale)) with dropout (`dropout`'s bits and rate), @ v, with a hand-written backward
+    that keeps no [B, heads, Lq, Lk] float tensor between the passes.
 
-    Both passes run a few batch rows at a time (ATTENTION_CHUNK_BYTES). The backward recomputes each chunk's
-    forward under autograd and differentiates it, so its gradients are the plain expression's, bit for bit;
-    between the passes only the dropout's keep mask (one byte per weight) is kept.
+    Both passes run a few batch rows at a time (ATTENTION_CHUNK_BYTES of scores, which stay in cache). The
+    mask is added to the scores as 0 / the dtype's minimum and dropout multiplies by the byte keep mask
+    (CPU's masked_fill with a bool mask is several times slower than either). The backward recomputes each
+    chunk's softmax and applies its gradient directly; between the passes only the keep mask (one byte per
+    weight) is kept. The arithmetic differs from the plain expression in rounding only: the scale multiplies
+    q before the product and 1 / (1 - p) multiplies the output instead of the weights (tests compare the two).
+    Runs in the inputs' dtype, also under autocast.
     q: [B, heads, Lq, hd]; k, v: [B, heads, Lk, hd]; allowed: [B, 1, Lq, Lk] bool.  -> [B, heads, Lq, hd]
     """
 
     @staticmethod
     def forward(ctx, q, k, v, allowed, p, scale):
-        b, heads, lq, _ = q.shape
-        keep = dropout_keep(torch.Size((b, heads, lq, k.shape[2])), p, q.device)
-        inv = dropout_scale(p)
-        out = torch.empty_like(q)
-        for rows in DroppedAttention.chunks(q, k):
-            out[rows] = DroppedAttention.attend(q[rows], k[rows], v[rows], allowed[rows], keep[rows], inv, scale)
-        ctx.save_for_backward(q, k, v, allowed, keep)
-        ctx.scale, ctx.inv = scale, inv
-        return out
+        b, heads, lq, hd = q.shape
+        keep = dropout_keep(torch.Size((b, heads, lq, k.shape[2])), p, q.device).view(torch.uint8).flatten(0, 1)
+        qs, k3, v3 = (q * scale).flatten(0, 1), k.flatten(0, 1), v.flatten(0, 1)  # [B * heads, L, hd]
+        out = torch.empty_like(qs)
+        with torch.autocast(q.device.type, enabled=False):
+            for rows, heads_rows in DroppedAttention.chunks(q, k):
+                weights = DroppedAttention.weights(qs[heads_rows], k3[heads_rows], allowed[rows])
+                torch.bmm(weights.mul_(keep[heads_rows]), v3[heads_rows], out=out[heads_rows])
+        ctx.save_for_backward(qs, k3, v3, allowed, keep)
+        ctx.scale, ctx.inv = scale, dropout_scale(p)
+        return out.mul_(ctx.inv).view(b, heads, lq, hd)
 
     @staticmethod
     def backward(ctx, grad):
-        q, k, v, allowed, keep = ctx.saved_tensors
-        dq, dk, dv = torch.empty_like(q), torch.empty_like(k), torch.empty_like(v)
-        for rows in DroppedAttention.chunks(q, k):
-            with torch.enable_grad():
-                qc, kc, vc = (x[rows].detach().requires_grad_() for x in (q, k, v))
-                out = DroppedAttention.attend(qc, kc, vc, allowed[rows], keep[rows], ctx.inv, ctx.scale)
-                dq[rows], dk[rows], dv[rows] = torch.autograd.grad(out, (qc, kc, vc), grad[rows])
-        return dq, dk, dv, None, None, None
+        qs, k, v, allowed, keep = ctx.saved_tensors
+        grad = (grad * ctx.inv).flatten(0, 1)  # the gradient at (dropped weights) @ v
+        dq, dk, dv = torch.empty_like(qs), torch.empty_like(k), torch.empty_like(v)
+        with torch.autocast(qs.device.type, enabled=False):
+            for rows, hr in DroppedAttention.chunks(grad.view(allowed.shape[0], -1, *grad.shape[1:]), k):
+                weights = DroppedAttention.weights(qs[hr], k[hr], allowed[rows])  # [r * heads, Lq, Lk]
+                # products with a transposed [Lq, Lk] operand are taken transposed (bmm would copy it)
+                dv[hr] = torch.bmm(grad[hr].transpose(1, 2), weights * keep[hr]).transpose(1, 2)
+                d_weights = torch.bmm(grad[hr], v[hr].transpose(1, 2)).mul_(keep[hr])
+                d_scores = torch._softmax_backward_data(d_weights, weights, -1, weights.dtype)
+                torch.bmm(d_scores, k[hr], out=dq[hr])
+                dk[hr] = torch.bmm(qs[hr].transpose(1, 2), d_scores).transpose(1, 2)
+        b = allowed.shape[0]
+        return (dq.mul_(ctx.scale).view(b, -1, *dq.shape[1:]), dk.view(b, -1, *dk.shape[1:]),
+                dv.view(b, -1, *dv.shape[1:]), None, None, None)
 
     @staticmethod
-    def attend(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, allowed: torch.Tensor, keep: torch.Tensor,
-               inv: float, scale: float) -> torch.Tensor:
-        """The plain expression on a chunk, with `dropout`'s arithmetic (weights * keep-as-float * 1/(1-p))."""
-        scores = (q @ k.transpose(-1, -2)) * scale
-        weights = scores.masked_fill(~allowed, torch.finfo(scores.dtype).min).softmax(-1)
-        return (weights * keep.to(weights.dtype).mul_(inv)) @ v
+    def weights(qs: torch.Tensor, k: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
+        """softmax over keys of the scores with blocked keys at the dtype's minimum.
+
+        qs = q * scale, k: [r * heads, L, hd]; allowed: [r, 1, Lq, Lk].  -> [r * heads, Lq, Lk]"""
+        scores = torch.bmm(qs, k.transpose(1, 2))
+        blocked = allowed.logical_not().to(scores.dtype).mul_(torch.finfo(scores.dtype).min)  # [r, 1, Lq, Lk]
+        scores.view(allowed.shape[0], -1, *scores.shape[1:]).add_(blocked)
+        return scores.softmax(-1)
 
     @staticmethod
-    def chunks(q: torch.Tensor, k: torch.Tensor) -> list[slice]:
+    def chunks(q: torch.Tensor, k: torch.Tensor) -> list[tuple[slice, slice]]:
+        """Batch-row slices of about ATTENTION_CHUNK_BYTES of scores, and the same rows of [B * heads] tensors."""
         b, heads, lq, _ = q.shape
-        per_row = heads * lq * k.shape[2] * q.element_size()
+        per_row = heads * lq * k.shape[-2] * q.element_size()
         step = max(1, ATTENTION_CHUNK_BYTES // per_row)
-        return [slice(i, min(i + step, b)) for i in range(0, b, step)]
+        return [(slice(i, min(i + step, b)), slice(i * heads, min(i + step, b) * heads)) for i in range(0, b, step)]
+
+
+MLP_CHUNK_ROWS = 4096  # RecomputedMLP computes this many tokens' [4H] hidden activations at a time
+
+
+class RecomputedMLP(torch.autograd.Function):
+    """A GPT2MLP's c_proj(act(c_fc(y))) that keeps only y for the backward pass and recomputes c_fc and the
+    activation there, MLP_CHUNK_ROWS tokens at a time in both passes: no [N, 4H] hidden activation is held
+    from the forward to the backward, nor built whole, at the cost of one more [N, H] x [H, 4H] product.
+    Values are the plain expression's; gradients are up to the summation order of the weight gradients over
+    chunks (tests compare them). Follows the forward's autocast.
+    y: [N, H]; the weights are transformers Conv1D's ([in, out]).  -> [N, H]
+    """
+
+    @staticmethod
+    def forward(ctx, y, fc_weight, fc_bias, proj_weight, proj_bias, act):
+        ctx.act, ctx.autocast = act, (torch.is_autocast_enabled(y.device.type),
+                                      torch.get_autocast_dtype(y.device.type))
+        ctx.save_for_backward(y, fc_weight, fc_bias, proj_weight, proj_bias)
+        outs = [torch.addmm(proj_bias, act(torch.addmm(fc_bias, y[rows], fc_weight)), proj_weight)
+                for rows in RecomputedMLP.chunks(y)]
+        return outs[0] if len(outs) == 1 else torch.cat(outs)
+
+    @staticmethod
+    def backward(ctx, grad):
+        y, fc_weight, fc_bias, proj_weight, proj_bias = ctx.saved_tensors
+        enabled, dtype = ctx.autocast
+        weights = (fc_weight, fc_bias, proj_weight, proj_bias)
+        wanted = [w for w in weights if w.requires_grad]
+        totals = [torch.zeros_like(w) for w in wanted]
+        dy = torch.empty_like(y) if y.requires_grad else None
+        for rows in RecomputedMLP.chunks(y):
+            with torch.enable_grad(), torch.autocast(y.device.type, dtype=dtype, enabled=enabled):
+                y_ = y[rows].detach().requires_grad_(y.requires_grad)
+                out = torch.addmm(proj_bias, ctx.act(torch.addmm(fc_bias, y_, fc_weight)), proj_weight)
+            grads = torch.autograd.grad(out, ([y_] if dy is not None else []) + wanted, grad[rows])
+            if dy is not None:
+                dy[rows], grads = grads[0], grads[1:]
+            for total, g in zip(totals, grads):
+                total += g
+        per_weight = iter(totals)
+        return (dy, *(next(per_weight) if w.requires_grad else None for w in weights), None)
+
+    @staticmethod
+    def chunks(y: torch.Tensor) -> list[slice]:
+        return [slice(i, min(i + MLP_CHUNK_ROWS, len(y))) for i in range(0, len(y), MLP_CHUNK_ROWS)]
 
 
 def causal_mask(attention_mask: torch.Tensor, band: Optional[int] = None) -> torch.Tensor:
@@ -155,8 +222,9 @@ def _qkv(attn: nn.Module, y: torch.Tensor, queries: Optional[torch.Tensor | slic
 
 
 def _attend(block: nn.Module, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
-            allowed: torch.Tensor, training: bool) -> torch.Tensor:
-    """The rest of a GPT2Block after q/k/v: attention, projection, residual, MLP.
+            allowed: torch.Tensor, training: bool, recompute_mlp: bool = False) -> torch.Tensor:
+    """The rest of a GPT2Block after q/k/v: attention, projection, residual, MLP (RecomputedMLP in training
+    with recompute_mlp).
 
     x: [B, Lq, H] residual stream at the queries; q: [B, heads, Lq, hd]; k, v: [B, heads, L, hd];
     allowed: [B, 1, Lq, L] bool.  -> [B, Lq, H]
@@ -169,14 +237,20 @@ def _attend(block: nn.Module, x: torch.Tensor, q: torch.Tensor, k: torch.Tensor,
     else:
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed, scale=attn.scaling)
     x = x + dropout(_linear(attn.c_proj, o.transpose(1, 2).reshape(b, nq, h)), attn.resid_dropout.p, training)
-    return x + dropout(_linear(mlp.c_proj, mlp.act(_linear(mlp.c_fc, _norm(block.ln_2, x)))), mlp.dropout.p, training)
+    y = _norm(block.ln_2, x)
+    if recompute_mlp and training:
+        hidden = RecomputedMLP.apply(y.reshape(-1, h), mlp.c_fc.weight, mlp.c_fc.bias, mlp.c_proj.weight,
+                                     mlp.c_proj.bias, mlp.act).view(b, nq, h)
+    else:
+        hidden = _linear(mlp.c_proj, mlp.act(_linear(mlp.c_fc, y)))
+    return x + dropout(hidden, mlp.dropout.p, training)
 
 
 def _block(block: nn.Module, x: torch.Tensor, allowed: torch.Tensor, queries: Optional[torch.Tensor | slice],
-           training: bool) -> torch.Tensor:
+           training: bool, recompute_mlp: bool) -> torch.Tensor:
     """One GPT2Block's computation (pre-LN attention + MLP) with its own weights; outputs at `queries` only."""
     q, k, v = _qkv(block.attn, _norm(block.ln_1, x), queries)
-    return _attend(block, x if queries is None else x[:, queries], q, k, v, allowed, training)
+    return _attend(block, x if queries is None else x[:, queries], q, k, v, allowed, training, recompute_mlp)
 
 
 def gpt2_forward(
@@ -184,18 +258,20 @@ def gpt2_forward(
     x: torch.Tensor,  # [B, L, H] embedded tokens, position embedding added
     allowed: torch.Tensor,  # [B, 1, L, L] bool, True = may attend (causal_mask() or a head's own)
     queries: Optional[torch.Tensor | slice] = None,  # [Lq] int64 positions (or a slice) whose outputs are wanted
+    recompute_mlp: bool = False,  # in training, recompute each MLP's hidden activations in the backward
 ) -> torch.Tensor:
     """The transformers GPT-2 stack's computation over its own weights.  -> [B, Lq, H] after ln_f.
 
     Tests check it against GPT2Model's forward. Two things make it faster to train: the last block
     computes queries, attention output and MLP only at `queries` (DT reads 1 token in 3), and dropout
-    draws 16 bits per element. Dropout follows gpt.training.
+    draws 16 bits per element. Dropout follows gpt.training. recompute_mlp trades one more product per
+    block for not holding the [B, L, 4H] MLP activations until the backward (RecomputedMLP).
     """
     x = dropout(x, gpt.drop.p, gpt.training)
     last = len(gpt.h) - 1
     for i, block in enumerate(gpt.h):
         q = queries if i == last else None
-        x = _block(block, x, allowed if q is None else allowed[:, :, q], q, gpt.training)
+        x = _block(block, x, allowed if q is None else allowed[:, :, q], q, gpt.training, recompute_mlp)
     return _norm(gpt.ln_f, x)
 
 

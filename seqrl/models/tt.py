@@ -103,7 +103,8 @@ class TrajectoryTransformer(HeadModel):
     ) -> torch.Tensor:
         """Next-token logits over the N bins of the column each position predicts.  -> [R, L, N]"""
         cols = torch.arange(start, start + tokens.shape[1], device=tokens.device) % self.transition_dim  # [L]
-        out = gpt2_forward(self.gpt, self._embed(tokens, cols) + self.gpt.wpe(positions), mask)  # [R, L, H]
+        x = self._embed(tokens, cols) + self.gpt.wpe(positions)  # [R, L, H]
+        out = gpt2_forward(self.gpt, x, mask, recompute_mlp=self.cfg.recompute_mlp)  # [R, L, H]
         return self._project(out, cols)
 
     def cached_logits(

@@ -72,6 +72,9 @@ class TTConfig(PlannerConfig):
     """Cross-entropy weight of reward tokens."""
     value_weight: float = 1.0
     """Cross-entropy weight of value tokens."""
+    recompute_mlp: bool = True
+    """Training: recompute each block's MLP activations in the backward pass instead of keeping them (about
+    40%% less activation memory for one more [H, 4H] product per block; the same values and gradients)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
