@@ -4,12 +4,22 @@ Both take the same windows (seqrl's sampler) and do forward, masked-MSE action l
 and an AdamW step; runs alternate so drift on the machine hits both alike.
 
     python bench/train_throughput.py [--steps 30] [--repeats 5] [--threads 1] [--compile] [--json FILE]
+
+--schedule-estimate also times `seqrl train` itself (DT defaults, batch 64 per optimizer step) for
+--estimate-steps steps in the ways a user scales it over this machine's cores: one process on one thread, one
+process on two threads, and two data-parallel processes of one thread each (torchrun over gloo, batch 32 per
+process), in fp32 and bf16; and reports the wall time 100,000 steps (the DT paper's schedule) would take.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import statistics
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import torch
@@ -42,6 +52,47 @@ def flops_per_step(cfg: DTConfig, batch: int, pruned: bool = False) -> float:
                                         cfg.context_len if pruned else None)
 
 
+PAPER_STEPS = 100_000
+LAYOUTS = {  # name -> (processes, threads per process)
+    "1 process x 1 thread": (1, 1),
+    "1 process x 2 threads": (1, 2),
+    "2 processes x 1 thread": (2, 1),
+}
+
+
+def train_rate(dataset: Path, processes: int, threads: int, precision: str, steps: int, work: Path) -> float:
+    """steps/s of `seqrl train` (median of its logged rates after the first log line)."""
+    out = work / f"p{processes}-t{threads}-{precision}"
+    args = ["-m", "seqrl", "train", "--dataset", str(dataset), "--out", str(out), "--steps", str(steps),
+            "--batch-size", str(64 // processes), "--threads", str(threads), "--mixed-precision", precision,
+            "--log-every", str(max(1, steps // 8)), "--checkpoint-every", str(steps), "--warmup-steps", "1000"]
+    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "HF_HUB_OFFLINE": "1"}
+    if processes > 1:
+        env["ACCELERATE_USE_CPU"] = "1"
+        args = ["-m", "torch.distributed.run", "--nproc_per_node", str(processes), "--master_port", "29531", *args]
+    r = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=env,
+                       cwd=Path(__file__).resolve().parents[1])
+    if r.returncode != 0:
+        raise SystemExit(f"seqrl train ({processes} x {threads}, {precision}) failed: {r.stderr[-500:]}")
+    rates = [json.loads(line)["steps_per_s"] for line in (out / "metrics.jsonl").read_text().splitlines()
+             if "steps_per_s" in line]
+    return statistics.median(rates[1:] or rates)
+
+
+def schedule_estimate(dataset: Path, steps: int) -> dict:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for precision in ("no", "bf16"):
+            for name, (processes, threads) in LAYOUTS.items():
+                rate = train_rate(dataset, processes, threads, precision, steps, Path(tmp))
+                rows.append({"layout": name, "processes": processes, "threads": threads,
+                             "precision": "fp32" if precision == "no" else precision, "steps_per_s": rate,
+                             "hours_for_100k": PAPER_STEPS / rate / 3600})
+                print(f"seqrl train, {name}, {rows[-1]['precision']}: {rate:.2f} steps/s -> "
+                      f"{rows[-1]['hours_for_100k']:.1f} h for {PAPER_STEPS:,} steps", flush=True)
+    return {"steps": steps, "rows": rows, "best": max(rows, key=lambda r: r["steps_per_s"])}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", default="hopper-medium-replay-v5")
@@ -50,6 +101,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--compile", action="store_true", help="also time seqrl's step under torch.compile (~80 s)")
+    ap.add_argument("--schedule-estimate", action="store_true",
+                    help="also time `seqrl train` over 1-2 processes and threads, and estimate 100k steps' wall time")
+    ap.add_argument("--estimate-steps", type=int, default=300)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -115,6 +169,8 @@ def main() -> None:
         "achieved_gflops": {k: v * done[k] / 1e9 for k, v in med.items()},
         "gemm_256_gflops": gemm, "peak_rss_mb": peak_rss_mb(),
     }
+    if args.schedule_estimate:
+        result["schedule_estimate"] = schedule_estimate(dataset_path(args.dataset), args.estimate_steps)
     print(f"{'run':<12} {'steps/s':>8} {'ms/step':>8} {'GFLOP/step':>10} {'GFLOP/s':>8}")
     for k, v in med.items():
         print(f"{k:<12} {v:>8.2f} {1000 / v:>8.1f} {done[k] / 1e9:>10.1f} {v * done[k] / 1e9:>8.1f}")

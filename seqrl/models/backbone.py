@@ -68,19 +68,22 @@ def dropout_scale(p: float) -> float:
 
 
 ATTENTION_CHUNK_BYTES = 4 << 20  # DroppedAttention works on this many bytes of [heads, Lq, Lk] scores at a time
+QUERY_BLOCKS = 4  # DroppedAttention splits the queries into this many blocks, each over the keys it may reach
 
 
 class DroppedAttention(torch.autograd.Function):
     """softmax(mask(q k^T * scale)) with dropout (`dropout`'s bits and rate), @ v, with a hand-written backward
     that keeps no [B, heads, Lq, Lk] float tensor between the passes.
 
-    Both passes run a few batch rows at a time (ATTENTION_CHUNK_BYTES of scores, which stay in cache). The
-    mask is added to the scores as 0 / the dtype's minimum and dropout multiplies by the byte keep mask
-    (CPU's masked_fill with a bool mask is several times slower than either). The backward recomputes each
-    chunk's softmax and applies its gradient directly; between the passes only the keep mask (one byte per
-    weight) is kept. The arithmetic differs from the plain expression in rounding only: the scale multiplies
-    q before the product and 1 / (1 - p) multiplies the output instead of the weights (tests compare the two).
-    Runs in the inputs' dtype, also under autocast.
+    Both passes run a few batch rows at a time (ATTENTION_CHUNK_BYTES of scores, which stay in cache) and,
+    within them, QUERY_BLOCKS blocks of queries, each against the leading keys that some query of the block
+    may attend to: under a causal mask, 5/8 of the full products. The mask is added to the scores as 0 / the
+    dtype's minimum and dropout multiplies by the byte keep mask (CPU's masked_fill with a bool mask is
+    several times slower than either). The backward recomputes each block's softmax and applies its gradient
+    directly; between the passes only the keep mask (one byte per weight) is kept. The arithmetic differs
+    from the plain expression in rounding only: the scale multiplies q before the product, 1 / (1 - p)
+    multiplies the output instead of the weights, and keys no query may see are left out instead of
+    weighted by exactly 0 (tests compare the two). Runs in the inputs' dtype, also under autocast.
     q: [B, heads, Lq, hd]; k, v: [B, heads, Lk, hd]; allowed: [B, 1, Lq, Lk] bool.  -> [B, heads, Lq, hd]
     """
 
@@ -90,28 +93,33 @@ class DroppedAttention(torch.autograd.Function):
         keep = dropout_keep(torch.Size((b, heads, lq, k.shape[2])), p, q.device).view(torch.uint8).flatten(0, 1)
         qs, k3, v3 = (q * scale).flatten(0, 1), k.flatten(0, 1), v.flatten(0, 1)  # [B * heads, L, hd]
         out = torch.empty_like(qs)
+        blocks = DroppedAttention.blocks(allowed)
         with torch.autocast(q.device.type, enabled=False):
-            for rows, heads_rows in DroppedAttention.chunks(q, k):
-                weights = DroppedAttention.weights(qs[heads_rows], k3[heads_rows], allowed[rows])
-                torch.bmm(weights.mul_(keep[heads_rows]), v3[heads_rows], out=out[heads_rows])
+            for rows, hr in DroppedAttention.chunks(q, k):
+                for qb, kn in blocks:
+                    weights = DroppedAttention.weights(qs[hr, qb], k3[hr, :kn], allowed[rows, :, qb, :kn])
+                    out[hr, qb] = torch.bmm(weights.mul_(keep[hr, qb, :kn]), v3[hr, :kn])
         ctx.save_for_backward(qs, k3, v3, allowed, keep)
-        ctx.scale, ctx.inv = scale, dropout_scale(p)
+        ctx.scale, ctx.inv, ctx.blocks = scale, dropout_scale(p), blocks
         return out.mul_(ctx.inv).view(b, heads, lq, hd)
 
     @staticmethod
     def backward(ctx, grad):
         qs, k, v, allowed, keep = ctx.saved_tensors
         grad = (grad * ctx.inv).flatten(0, 1)  # the gradient at (dropped weights) @ v
-        dq, dk, dv = torch.empty_like(qs), torch.empty_like(k), torch.empty_like(v)
+        dq, dk, dv = torch.empty_like(qs), torch.zeros_like(k), torch.zeros_like(v)
         with torch.autocast(qs.device.type, enabled=False):
             for rows, hr in DroppedAttention.chunks(grad.view(allowed.shape[0], -1, *grad.shape[1:]), k):
-                weights = DroppedAttention.weights(qs[hr], k[hr], allowed[rows])  # [r * heads, Lq, Lk]
-                # products with a transposed [Lq, Lk] operand are taken transposed (bmm would copy it)
-                dv[hr] = torch.bmm(grad[hr].transpose(1, 2), weights * keep[hr]).transpose(1, 2)
-                d_weights = torch.bmm(grad[hr], v[hr].transpose(1, 2)).mul_(keep[hr])
-                d_scores = torch._softmax_backward_data(d_weights, weights, -1, weights.dtype)
-                torch.bmm(d_scores, k[hr], out=dq[hr])
-                dk[hr] = torch.bmm(qs[hr].transpose(1, 2), d_scores).transpose(1, 2)
+                for qb, kn in ctx.blocks:
+                    weights = DroppedAttention.weights(qs[hr, qb], k[hr, :kn], allowed[rows, :, qb, :kn])
+                    kept = keep[hr, qb, :kn]
+                    g = grad[hr, qb]
+                    # products with a transposed [Lq, Lk] operand are taken transposed (bmm would copy it)
+                    dv[hr, :kn] += torch.bmm(g.transpose(1, 2), weights * kept).transpose(1, 2)
+                    d_weights = torch.bmm(g, v[hr, :kn].transpose(1, 2)).mul_(kept)
+                    d_scores = torch._softmax_backward_data(d_weights, weights, -1, weights.dtype)
+                    dq[hr, qb] = torch.bmm(d_scores, k[hr, :kn])
+                    dk[hr, :kn] += torch.bmm(qs[hr, qb].transpose(1, 2), d_scores).transpose(1, 2)
         b = allowed.shape[0]
         return (dq.mul_(ctx.scale).view(b, -1, *dq.shape[1:]), dk.view(b, -1, *dk.shape[1:]),
                 dv.view(b, -1, *dv.shape[1:]), None, None, None)
@@ -120,7 +128,7 @@ class DroppedAttention(torch.autograd.Function):
     def weights(qs: torch.Tensor, k: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
         """softmax over keys of the scores with blocked keys at the dtype's minimum.
 
-        qs = q * scale, k: [r * heads, L, hd]; allowed: [r, 1, Lq, Lk].  -> [r * heads, Lq, Lk]"""
+        qs = q * scale: [r * heads, Lq, hd]; k: [r * heads, Lk, hd]; allowed: [r, 1, Lq, Lk].  -> [r * heads, Lq, Lk]"""
         scores = torch.bmm(qs, k.transpose(1, 2))
         blocked = allowed.logical_not().to(scores.dtype).mul_(torch.finfo(scores.dtype).min)  # [r, 1, Lq, Lk]
         scores.view(allowed.shape[0], -1, *scores.shape[1:]).add_(blocked)
@@ -133,6 +141,15 @@ class DroppedAttention(torch.autograd.Function):
         per_row = heads * lq * k.shape[-2] * q.element_size()
         step = max(1, ATTENTION_CHUNK_BYTES // per_row)
         return [(slice(i, min(i + step, b)), slice(i * heads, min(i + step, b) * heads)) for i in range(0, b, step)]
+
+    @staticmethod
+    def blocks(allowed: torch.Tensor) -> list[tuple[slice, int]]:
+        """QUERY_BLOCKS query slices, each with how many leading keys some query of it may attend to."""
+        lq, lk = allowed.shape[-2:]
+        reach = allowed.any(0)[0]  # [Lq, Lk]
+        needed = lk - reach.flip(-1).to(torch.uint8).argmax(-1)  # [Lq]: 1 + the last key each query may see
+        size = -(-lq // QUERY_BLOCKS)
+        return [(slice(i, min(i + size, lq)), int(needed[i:i + size].max())) for i in range(0, lq, size)]
 
 
 MLP_CHUNK_ROWS = 4096  # RecomputedMLP computes this many tokens' [4H] hidden activations at a time
