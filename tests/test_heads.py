@@ -34,6 +34,7 @@ def test_every_head_trains_saves_and_loads(algo, synthetic, tmp_path):
     losses = [line for line in (tmp_path / algo / "metrics.jsonl").read_text().splitlines()]
     first, last = (float(__import__("json").loads(x)["loss"]) for x in (losses[0], losses[-1]))
     assert last < first, f"{algo}: loss {first} -> {last}"
+    assert all(0 <= __import__("json").loads(x)["action_mse"] <= 4 for x in losses)  # every head's action error
     model = from_pretrained(str(tmp_path / algo))
     assert algo_of(model) == algo
     again = from_pretrained(str(tmp_path / algo))

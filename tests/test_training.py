@@ -245,6 +245,7 @@ def test_validation_loss_is_logged_on_held_out_episodes(synthetic, tmp_path):
     fit(cfg(out, val_fraction=0.4), TINY_DT, synthetic)
     logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert all(x["val/loss"] > 0 for x in logged) and len({x["val/loss"] for x in logged}) > 1
+    assert all(x["val/action_mse"] == pytest.approx(x["val/loss"]) for x in logged)  # DT's loss is its action MSE
     again = tmp_path / "again"
     fit(cfg(again, val_fraction=0.4), TINY_DT, synthetic)
     assert [json.loads(x)["val/loss"] for x in (again / "metrics.jsonl").read_text().splitlines()] == [

@@ -255,3 +255,20 @@ def test_training_loss_and_gradients_match_the_plain_autograd_implementation(syn
     assert fast_grads.keys() == plain_grads.keys()
     for name, grad in plain_grads.items():
         torch.testing.assert_close(fast_grads[name], grad, rtol=1e-4, atol=1e-6, msg=name)
+
+
+def test_action_mse_of_a_perfect_token_predictor_is_the_binning_error(synthetic):
+    """action_mse decodes the most likely bin at each action token: with logits that pick the true bin it is
+    the squared error of the bins' centres against the data's actions, in [-1, 1] units."""
+    model, flat = make_model(synthetic)
+    batch = WindowSampler(flat, 4, 16, seed=2).sample()
+    target = model.tokenize(batch)[:, 1:]
+    model.logits = lambda tokens, start, positions, mask: 10.0 * torch.nn.functional.one_hot(target, SMALL.num_bins)
+    obs, act = model.spec.obs_dim, model.spec.act_dim
+    actions = batch.actions[batch.attention_mask.bool()]  # [n, act_dim] of the valid steps
+    binned = model.discretizer.decode(model.discretizer.encode(actions, slice(obs, obs + act)), slice(obs, obs + act))
+    low, high = torch.tensor(model.spec.action_low), torch.tensor(model.spec.action_high)
+    unit = [2 * (x.float() - low) / (high - low) - 1 for x in (binned, actions)]
+    assert float(((unit[0] - unit[1]) ** 2).mean()) > 0  # the bins do lose something
+    assert float(model(batch).metrics["action_mse"]) == pytest.approx(float(((unit[0] - unit[1]) ** 2).mean()),
+                                                                      rel=1e-5)

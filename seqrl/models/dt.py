@@ -141,9 +141,10 @@ class DecisionTransformer(HeadModel):
         valid = batch.attention_mask.bool()
         if self.spec.discrete:
             loss = F.cross_entropy(pred[valid].float(), batch.actions[valid])
-        else:
-            loss = F.mse_loss(pred[valid].float(), self.units.to_unit(batch.actions)[valid])
-        return HeadOutput(loss=loss, metrics={})
+            error = (pred[valid].argmax(-1) != batch.actions[valid]).float().mean()
+            return HeadOutput(loss=loss, metrics={"action_error": error})
+        loss = F.mse_loss(pred[valid].float(), self.units.to_unit(batch.actions)[valid])
+        return HeadOutput(loss=loss, metrics={"action_mse": loss.detach()})
 
     @torch.no_grad()
     def act(

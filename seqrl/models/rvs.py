@@ -98,7 +98,8 @@ class RvSModel(HeadModel):
         out = self.logits(batch.observations[:, -1], self.outcome_of(batch))
         if self.spec.discrete:
             loss = F.cross_entropy(out.float(), batch.actions[:, -1])
-            return HeadOutput(loss=loss, metrics={})
+            error = (out.argmax(-1) != batch.actions[:, -1]).float().mean()
+            return HeadOutput(loss=loss, metrics={"action_error": error})
         target = self.units.to_unit(batch.actions[:, -1])
         log_std = self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
         nll = (0.5 * ((target - out.float()) / log_std.exp()) ** 2 + log_std + 0.5 * math.log(2 * math.pi)).sum(-1)

@@ -20,6 +20,7 @@ from seqrl.data.spec import DataSpec
 from seqrl.data.tokenizers import Discretizer
 from seqrl.data.windows import Batch, FlatEpisodes
 from seqrl.errors import SeqrlError
+from seqrl.models.actions import UnitActions
 from seqrl.models.backbone import gpt2_backbone, gpt2_extend, gpt2_forward, gpt2_init
 from seqrl.models.base import HeadModel, HeadOutput
 from seqrl.models.tt_config import TTConfig
@@ -49,6 +50,7 @@ class TrajectoryTransformer(HeadModel):
         w[spec.obs_dim:spec.obs_dim + spec.act_dim] = cfg.action_weight
         w[-2], w[-1] = cfg.reward_weight, cfg.value_weight
         self.register_buffer("column_weights", w, persistent=False)  # [D] loss weight of each target column
+        self.units = UnitActions(spec)  # for action_mse in the units the other heads report it in
 
     @property
     def transition_dim(self) -> int:
@@ -73,11 +75,14 @@ class TrajectoryTransformer(HeadModel):
     def _rewards(self, rewards: torch.Tensor, terminations: torch.Tensor) -> torch.Tensor:
         return rewards + self.cfg.termination_penalty * terminations.to(rewards.dtype)
 
+    def transitions(self, batch: Batch) -> torch.Tensor:
+        """Batch windows -> [B, K, D] the values the tokens bin (obs, action, reward, value)."""
+        rewards = self._rewards(batch.rewards, batch.terminations)
+        return torch.cat([batch.observations, batch.actions, rewards[..., None], batch.values[..., None]], dim=-1)
+
     def tokenize(self, batch: Batch) -> torch.Tensor:
         """Batch windows -> [B, K * D] bin indices (transition-major: obs, action, reward, value)."""
-        rewards = self._rewards(batch.rewards, batch.terminations)
-        joined = torch.cat([batch.observations, batch.actions, rewards[..., None],
-                            batch.values[..., None]], dim=-1)  # [B, K, D]
+        joined = self.transitions(batch)  # [B, K, D]
         return self.discretizer.encode(joined).reshape(joined.shape[0], -1)
 
     # ---------------------------------------------------------------- the GPT
@@ -134,9 +139,12 @@ class TrajectoryTransformer(HeadModel):
         return torch.bmm(hidden.transpose(0, 1), w.to(hidden.dtype)).transpose(0, 1)
 
     def forward(self, batch: Batch) -> HeadOutput:
-        """Weighted next-token cross-entropy over the valid tokens of the windows."""
+        """Weighted next-token cross-entropy over the valid tokens of the windows; metrics: the action and value
+        tokens' cross-entropy, and action_mse, the squared error in [-1, 1] units of the most likely bin's
+        centre at each action token (the heads' common action error)."""
         d = self.transition_dim
-        tokens = self.tokenize(batch)  # [B, K*D]
+        joined = self.transitions(batch)  # [B, K, D]
+        tokens = self.discretizer.encode(joined).reshape(joined.shape[0], -1)  # [B, K*D]
         valid = batch.attention_mask.bool().repeat_interleave(d, dim=1)  # [B, K*D]
         inp, target = tokens[:, :-1], tokens[:, 1:]
         index = torch.arange(inp.shape[1], device=inp.device)
@@ -149,8 +157,24 @@ class TrajectoryTransformer(HeadModel):
         loss = (ce * self.column_weights[cols] * m).sum() / m.sum().clamp(min=1)
         act = (cols >= self.spec.obs_dim) & (cols < self.spec.obs_dim + self.spec.act_dim)
         metrics = {"action_ce": (ce * m * act).sum().detach() / (m * act).sum().clamp(min=1),
-                   "value_ce": (ce * m * (cols == d - 1)).sum().detach() / (m * (cols == d - 1)).sum().clamp(min=1)}
+                   "value_ce": (ce * m * (cols == d - 1)).sum().detach() / (m * (cols == d - 1)).sum().clamp(min=1),
+                   "action_mse": self._action_mse(logits.detach(), joined, cols, m * act)}
         return HeadOutput(loss=loss, metrics=metrics)
+
+    def _action_mse(self, logits: torch.Tensor, joined: torch.Tensor, cols: torch.Tensor,
+                    weight: torch.Tensor) -> torch.Tensor:
+        """Squared error in [-1, 1] units of the argmax bins' centres at the target tokens with weight 1.
+
+        logits [B, L - 1, N]; joined [B, K, D] true values; cols, weight [B * (L - 1)] per target token."""
+        pick = weight.bool()
+        target_cols = cols[pick]
+        predicted = self.bin_centres[target_cols, logits.reshape(-1, logits.shape[-1]).argmax(-1)[pick]]
+        true = joined.reshape(len(joined), -1)[:, 1:].reshape(-1)[pick]
+        j = target_cols - self.spec.obs_dim  # action dimension of each target
+        if self.units.bounded:
+            low, high = self.units.low[j], self.units.high[j]
+            predicted, true = ((2 * (x.float() - low) / (high - low) - 1).clamp(-1, 1) for x in (predicted, true))
+        return ((predicted.float() - true.float()) ** 2).mean() if len(j) else joined.new_zeros(())
 
 
 class KVBuffer:
