@@ -39,12 +39,16 @@ HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps
     "dt-band": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start", "--attention-band", "20",
                 "--context-len", "60", "--batch-size", "22"],
     "rvs-r": ["--algo", "rvs-r"],
+    # RvS-R evaluated (also periodically) at seqrl's default target, the best return in its training data
+    # (TARGETS below): its outcome input, target / H, extrapolates linearly past the data's range
+    "rvs-r-best": ["--algo", "rvs-r"],
     "bc": ["--algo", "bc"],
     "bc10": ["--algo", "bc", "--top-percent", "10"],
     # TT at a CPU budget: the paper's model, sequences of 5 transitions (the planner's window), batch 64,
     # no attention dropout (lets CPU attention run fused)
     "tt": ["--algo", "tt", "--batch-size", "64", "--context-len", "5", "--attn-dropout", "0", "--warmup-steps", "300"],
 }
+TARGETS = {"rvs-r-best": None}  # head -> its own evaluation target (None: seqrl's default, the data's best return)
 EVAL = {  # head -> extra seqrl eval options
     # a plan of 4 imagined steps after 1 real transition fits the 5-transition window: it never slides
     "tt": ["--beam-width", "32", "--horizon", "4", "--plan-context", "1"],
@@ -92,8 +96,10 @@ def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, targe
     every = str(max(1000, steps // 5))
     # periodic evaluations (10 episodes at the target, on other episode seeds than the final one) give the
     # "best checkpoint" column; TT's beam search makes them too slow at this budget
+    target = TARGETS.get(head, target)
+    targeted = [] if target is None else ["--target", str(target)]
     periodic = [] if head == "tt" else ["--eval-every", every, "--eval-episodes", str(episodes),
-                                        "--eval-target", str(target)]
+                                        *(["--eval-target", str(target)] if target is not None else [])]
     train_cpu = None
     if not (out / "checkpoints" / f"step-{steps}").is_dir():
         out.mkdir(parents=True, exist_ok=True)
@@ -104,10 +110,10 @@ def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, targe
     if train_s < 60:  # trained earlier (same options, e.g. by hand with `seqrl train`): time it from its log
         train_s, train_cpu = logged_train_seconds(out / "metrics.jsonl"), None
     t0 = time.perf_counter()
-    run_logged([*seqrl, "eval", str(out), "--target", str(target), "--episodes", str(episodes), "--seed", "0",
+    run_logged([*seqrl, "eval", str(out), *targeted, "--episodes", str(episodes), "--seed", "0",
                 "--threads", "1", "--json", str(out / "bench-eval.json"), *EVAL.get(head, [])], out / "eval.log")
     (res,) = json.loads((out / "bench-eval.json").read_text())
-    row = {"dataset": dataset, "head": head, "seed": seed, "steps": steps, "target": target,
+    row = {"dataset": dataset, "head": head, "seed": seed, "steps": steps, "target": res["target_return"],
            "mean_return": res["mean_return"], "std_return": res["std_return"],
            "normalized_score": res["normalized_score"], "episodes": episodes,
            "train_seconds": train_s, "eval_seconds": time.perf_counter() - t0}

@@ -46,6 +46,7 @@ HEAD_LABELS = {
     "hf-dt": "peer: transformers DecisionTransformerModel, HF-blog training and rollout",
     "tt": "seqrl TT (beam 32, horizon 4, 1 context transition; medium-replay seed 0 trained with the earlier forward)",
     "rvs-r": "seqrl RvS-R", "bc": "seqrl BC",
+    "rvs-r-best": "seqrl RvS-R at seqrl's default target, the best return in the training data",
     "bc10": "seqrl 10%BC",
     "dt-band": "seqrl DT, `--attention-band 20 --context-len 60 --batch-size 22` (evaluated by KV stream)",
 }
@@ -226,18 +227,43 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
 
 
 def tt_train_section(tt: dict) -> list[str]:
+    baseline = f" against the code of commit {tt['baseline']} (`baseline`)" if tt.get("baseline") else ""
     out = [f"`{display_command(tt['command'])}` ({fmt_machine(tt['machine'])}, one thread, each configuration in "
-           "its own process, the mean of its timed steps after a warm-up step; GFLOP/s against the 256x256 GEMM "
-           "measured in the same process):", "",
-           "| env dims | attention dropout | precision | s / step | GFLOP / step | GFLOP/s | share of GEMM "
-           "| peak RSS MB |", "|---|---|---|---|---|---|---|---|"]
+           f"its own process, alternating{baseline}, the mean of its timed steps after a warm-up step; GFLOP/s "
+           "against the 256x256 GEMM measured in the same process):", "",
+           "| code | env dims | batch 256 as | precision | s / step | GFLOP / step | GFLOP/s | share of GEMM "
+           "| peak RSS MB |", "|---|---|---|---|---|---|---|---|---|"]
+    layouts = {"256": "one batch", "64x4": "4 x 64 accumulated"}
     for r in tt["rows"]:
-        out.append(f"| {r['env']} | {r['attn_dropout']:g} | {'bf16' if r['bf16'] else 'fp32'} | "
+        out.append(f"| {r['code']} | {r['env']} | {layouts[r['layout']]} | {'bf16' if r['bf16'] else 'fp32'} | "
                    f"{r['seconds_per_step']:.1f} | {r['gflop_per_step']:.0f} | {r['gflops']:.1f} | "
                    f"{100 * r['share_of_gemm']:.0f}% (GEMM {r['gemm_256_gflops']:.0f}) | {r['peak_rss_mb']:.0f} |")
+    speedups = "; ".join(f"{env}: " + ", ".join(f"{x:.2f}x as {layouts[k]}" for k, x in by.items())
+                         for env, by in tt.get("speedup_vs_baseline", {}).items())
     return out + ["", "The paper's TT config: 4 layers, 4 heads, embed 128, 100 bins, 10-transition sequences, "
-                  "batch 256. A GEMM rate that differs between rows is the machine's load during that run (other "
-                  "benches shared the cores); each row's share is against its own.", ""]
+                  "attention dropout 0.1, batch 256 (`--batch-size 64 --grad-accum 4` accumulates it in four "
+                  "micro-batches). A GEMM rate that differs between rows is the machine's load during that run; "
+                  "each row's share is against its own." + (f" fp32 step time, baseline / seqrl: {speedups}."
+                                                            if speedups else ""), ""]
+
+
+def val_signal_section(v: dict) -> list[str]:
+    out = ["### Held-out action error against the rollout score", "",
+           "`python bench/val_signal.py` trains with `--val-fraction` and periodic rollouts, and compares "
+           "`val/action_mse` on the held-out episodes with the normalized rollout score at each log point:", "",
+           "| dataset | head | seed | steps | points | Spearman(val/action_mse, score) | score at the lowest "
+           "val/action_mse (step) | best score | last score |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in v["rows"]:
+        out.append(f"| {r['dataset']} | {SUMMARY_HEADS.get(r['head'], r['head'])} | {r['seed']} | {r['steps']} | "
+                   f"{len(r['points'])} | {r['spearman_val_mse_vs_score']:+.2f} | {r['score_at_lowest_val_mse']:.1f} "
+                   f"({r['step_of_lowest_val_mse']}) | {r['best_score']:.1f} | {r['last_score']:.1f} |")
+    out += ["", "A negative correlation means a lower held-out error goes with a higher score. Each rollout is "
+            f"{v['rows'][0]['episodes']} episodes at the data's best return.", ""]
+    for r in v["rows"]:
+        out += [f"{r['head']} on {r['dataset']}, seed {r['seed']}: " + ", ".join(
+            f"step {p['step']}: val {p['val_action_mse']:.4f} / score {p['normalized_score']:.1f}"
+            for p in r["points"]), ""]
+    return out
 
 
 def kill_section(k: dict) -> list[str]:
@@ -343,6 +369,9 @@ def main() -> None:
     tt = load("tt_train_throughput")
     if tt:
         lines += ["### Trajectory Transformer training", "", *tt_train_section(tt)]
+    val = load("val_signal")
+    if val:
+        lines += val_signal_section(val)
     kills = load("kill_resume")
     if kills:
         lines += ["### Killed and resumed", "", *kill_section(kills)]
