@@ -46,7 +46,7 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
     """
     if not training or p == 0:
         return x
-    return x.masked_fill(dropout_drop(x.shape, p, x.device), 0).mul_(dropout_scale(p))
+    return x * dropout_keep(x.shape, p, x.device).to(x.dtype).mul_(dropout_scale(p))
 
 
 def dropout_keep(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
