@@ -83,7 +83,10 @@ def quality_section(q: dict) -> list[str]:
         best = [r["best_normalized_score"] for r in cell if "best_normalized_score" in r]
         best_text = "-" if not best else f"{np.mean(best):.1f}" + (
             f" ({len(best)} of {len(cell)} seeds)" if len(best) < len(cell) else "")
-        out.append(f"| {key[0]} | {HEAD_LABELS.get(key[1], key[1])} | {key[2]} | "
+        targets = sorted({r["target"] for r in cell})
+        label = HEAD_LABELS.get(key[1], key[1]) + ("" if targets == [3600.0] else
+                                                   f" (target {', '.join(f'{t:.0f}' for t in targets)})")
+        out.append(f"| {key[0]} | {label} | {key[2]} | "
                    f"{', '.join(str(r['seed']) for r in cell)} | "
                    f"{ns.mean():.1f} +/- {ns.std():.1f} | {', '.join(f'{x:.1f}' for x in ns)} | "
                    f"{ret.mean():.0f} | {best_text} | {train_minutes(cell)} |")
