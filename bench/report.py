@@ -61,6 +61,8 @@ def display_command(command: str) -> str:
             skip = False
         elif w in ("--work", "--json", "--data", "--datasets-json"):
             skip = True
+        elif out and out[-1] == "--baseline":  # a local checkout's path
+            out.append("CHECKOUT")
         else:
             out.append(w)
     return " ".join(out)
@@ -229,7 +231,7 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
     return out
 
 
-def tt_train_section(tt: dict) -> list[str]:
+def tt_train_section(tt: dict, prof: dict | None = None) -> list[str]:
     baseline = f" against the code of commit {tt['baseline']} (`baseline`)" if tt.get("baseline") else ""
     out = [f"`{display_command(tt['command'])}` ({fmt_machine(tt['machine'])}, one thread, each configuration in "
            f"its own process, alternating{baseline}, the mean of its timed steps after a warm-up step; GFLOP/s "
@@ -241,6 +243,12 @@ def tt_train_section(tt: dict) -> list[str]:
         out.append(f"| {r['code']} | {r['env']} | {layouts[r['layout']]} | {'bf16' if r['bf16'] else 'fp32'} | "
                    f"{r['seconds_per_step']:.1f} | {r['gflop_per_step']:.0f} | {r['gflops']:.1f} | "
                    f"{100 * r['share_of_gemm']:.0f}% (GEMM {r['gemm_256_gflops']:.0f}) | {r['peak_rss_mb']:.0f} |")
+    for r in (prof or {}).get("rows", []):
+        if "profile" in r:
+            out += ["", f"`{display_command(prof['command'])}`: where one {r['env']} fp32 step "
+                    f"({layouts[r['layout']]}, {r['seconds_per_step']:.1f} s, {100 * r['share_of_gemm']:.0f}% of the "
+                    "GEMM) spends its time (torch profiler, self CPU time): "
+                    + ", ".join(f"{k} {100 * v:.0f}%" for k, v in r["profile"].items()) + "."]
     speedups = "; ".join(f"{env}: " + ", ".join(f"{x:.2f}x as {layouts[k]}" for k, x in by.items())
                          for env, by in tt.get("speedup_vs_baseline", {}).items())
     return out + ["", "The paper's TT config: 4 layers, 4 heads, embed 128, 100 bins, 10-transition sequences, "
@@ -371,7 +379,7 @@ def main() -> None:
         lines += plan_section(plan)
     tt = load("tt_train_throughput")
     if tt:
-        lines += ["### Trajectory Transformer training", "", *tt_train_section(tt)]
+        lines += ["### Trajectory Transformer training", "", *tt_train_section(tt, load("tt_train_profile"))]
     val = load("val_signal")
     if val:
         lines += val_signal_section(val)

@@ -39,7 +39,34 @@ def tt_flops_per_step(obs_dim: int, act_dim: int, batch: int, context_len: int =
     return 3 * batch * (layers * per_block + 2 * n * embed * bins)
 
 
-def one_run(env: str, bf16: bool, layout: str, steps: int) -> dict:
+OP_KINDS = {  # profile categories: aten ops by what they do
+    "GEMM (mm, addmm, bmm)": ("aten::mm", "aten::addmm", "aten::bmm"),
+    "dropout random bits": ("aten::random_", "aten::lt", "aten::ge"),
+    "copies and dtype casts": ("aten::copy_",),
+    "elementwise mul / add / fill": ("aten::mul", "aten::mul_", "aten::add", "aten::add_", "aten::masked_fill",
+                                     "aten::masked_fill_", "aten::zero_", "aten::fill_"),
+    "GELU and its backward": ("aten::gelu", "aten::gelu_backward"),
+    "softmax and its backward": ("aten::_softmax", "aten::_softmax_backward_data"),
+    "LayerNorm and its backward": ("aten::native_layer_norm", "aten::native_layer_norm_backward"),
+}
+
+
+def profile_shares(step) -> dict[str, float]:
+    """Share of one step's self CPU time per OP_KINDS category (the rest: "other")."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        step()
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    shares: dict[str, float] = {}
+    for e in events:
+        kind = next((k for k, ops in OP_KINDS.items() if e.key in ops), "other")
+        shares[kind] = shares.get(kind, 0.0) + e.self_cpu_time_total / total
+    return dict(sorted(shares.items(), key=lambda kv: -kv[1]))
+
+
+def one_run(env: str, bf16: bool, layout: str, steps: int, profiled: bool = False) -> dict:
     """In this process: build the model, time `steps` optimizer steps after one warm-up step."""
     import numpy as np
     import torch
@@ -93,9 +120,12 @@ def one_run(env: str, bf16: bool, layout: str, steps: int) -> dict:
     seconds = (time.perf_counter() - t0) / steps
     gemm = (gemm_before + gemm_gflops()) / 2
     flops = tt_flops_per_step(obs_dim, act_dim, PAPER_BATCH)
-    return {"env": env, "bf16": bf16, "layout": layout, "batch_size": micro, "grad_accum": accum,
-            "seconds_per_step": seconds, "gflop_per_step": flops / 1e9, "gflops": flops / seconds / 1e9,
-            "gemm_256_gflops": gemm, "share_of_gemm": flops / seconds / 1e9 / gemm, "peak_rss_mb": peak_rss_mb()}
+    row = {"env": env, "bf16": bf16, "layout": layout, "batch_size": micro, "grad_accum": accum,
+           "seconds_per_step": seconds, "gflop_per_step": flops / 1e9, "gflops": flops / seconds / 1e9,
+           "gemm_256_gflops": gemm, "share_of_gemm": flops / seconds / 1e9 / gemm, "peak_rss_mb": peak_rss_mb()}
+    if profiled:
+        row["profile"] = profile_shares(step)
+    return row
 
 
 def main() -> None:
@@ -106,13 +136,15 @@ def main() -> None:
     ap.add_argument("--layouts", nargs="+", default=list(LAYOUTS), choices=list(LAYOUTS))
     ap.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     ap.add_argument("--baseline", default=None, help="a checkout of earlier code, run in fp32 at batch 256 beside")
+    ap.add_argument("--profile", action="store_true",
+                    help="profile one more step of this checkout's fp32 runs: time per kind of op")
     ap.add_argument("--one", nargs=4, metavar=("ROOT", "ENV", "BF16", "LAYOUT"), help=argparse.SUPPRESS)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     if args.one:  # a child process: one configuration of the code at ROOT, JSON on stdout
         root, env, bf16, layout = args.one
         sys.path.insert(0, root)
-        print(json.dumps(one_run(env, bf16 == "1", layout, args.steps)))
+        print(json.dumps(one_run(env, bf16 == "1", layout, args.steps, args.profile and bf16 == "0")))
         return
     codes = {"seqrl": str(ROOT)}
     if args.baseline:
@@ -123,8 +155,9 @@ def main() -> None:
     rows = []
     for _ in range(args.repeats):
         for code, env, bf16, layout in configs:
+            profiled = ["--profile"] if args.profile and code == "seqrl" else []
             r = subprocess.run([sys.executable, __file__, "--one", codes[code], env, str(int(bf16)), layout,
-                                "--steps", str(args.steps)], capture_output=True, text=True)
+                                "--steps", str(args.steps), *profiled], capture_output=True, text=True)
             if r.returncode != 0:
                 raise SystemExit(f"run {code} {env} {layout} bf16={bf16} failed: {r.stderr.strip().splitlines()[-1]}")
             row = {"code": code, **json.loads(r.stdout.strip().splitlines()[-1])}
