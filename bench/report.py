@@ -25,7 +25,8 @@ PIXEL_SWEEPS = {  # bench/results/<name>/sweep.json -> the command that made it 
     "sweep-dt-breakout-eps0.3": "seqrl sweep models/bench-pixels/breakout-eps0.3-dt-s0-1500 --target-range 5 45 5 "
                                 "--episodes 4 --seed 2000 --max-episode-steps 5000",
 }
-SUMMARY_HEADS = {"bc": "BC", "bc10": "10%BC", "rvs-r": "RvS-R", "dt": "DT", "tt": "TT", "hf-dt": "peer: HF DT"}
+SUMMARY_HEADS = {"bc": "BC", "bc10": "10%BC", "rvs-r": "RvS-R", "rvs-r-best": "RvS-R, data's best target",
+                 "dt": "DT", "dt-ema": "DT, --ema 0.999", "tt": "TT", "hf-dt": "peer: HF DT"}
 
 
 def load(name: str):
