@@ -261,8 +261,10 @@ def tt_train_section(tt: dict, prof: dict | None = None) -> list[str]:
 
 def val_signal_section(v: dict) -> list[str]:
     out = ["### Held-out action error against the rollout score", "",
-           "`python bench/val_signal.py` trains with `--val-fraction` and periodic rollouts, and compares "
-           "`val/action_mse` on the held-out episodes with the normalized rollout score at each log point:", "",
+           "`bench/val_signal.py` trains with `--val-fraction` and periodic rollouts, and compares "
+           "`val/action_mse` on the held-out episodes with the normalized rollout score at each log point "
+           f"({fmt_machine(v['machine'])}):", "",
+           *[f"    {c}" for c in sorted({display_command(r["command"]) for r in v["rows"]})], "",
            "| dataset | head | seed | steps | points | Spearman(val/action_mse, score) | score at the lowest "
            "val/action_mse (step) | best score | last score |", "|---|---|---|---|---|---|---|---|---|"]
     for r in v["rows"]:
