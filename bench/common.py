@@ -48,12 +48,13 @@ def median_rate(fn: Callable[[], int], repeats: int) -> tuple[float, list[float]
 def optimizer_steps(model: torch.nn.Module, opt: torch.optim.Optimizer, batches: list, autocast: bool,
                     params: Any = None, clip: float = 0.25) -> int:
     """One training step per batch (forward under bf16 autocast or not, backward, clip, AdamW step) -> steps."""
+    params = list(params if params is not None else model.parameters())  # a generator would clip only once
     for b in batches:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
             loss = model(b).loss
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params if params is not None else model.parameters(), clip)
+        torch.nn.utils.clip_grad_norm_(params, clip)
         opt.step()
     return len(batches)
 

@@ -157,6 +157,18 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
         out += ["", f"The model's work per step is {train['gflop_per_step']:.1f} GFLOP; seqrl's last block computes "
                 "only the state tokens the loss reads, and its dropout draws 16 random bits per element. A "
                 f"256x256 fp32 GEMM runs at {train['gemm_256_gflops']:.0f} GFLOP/s on the same core.", ""]
+        est = train.get("schedule_estimate")
+        if est:
+            work = train["executed_gflop_per_step"]["seqrl_fp32"]
+            out += [f"`--schedule-estimate`: `seqrl train` itself (DT defaults, 64 windows per optimizer step), "
+                    f"{est['steps']} steps per layout, median of its logged rates, and the wall time the DT paper's "
+                    "100,000 steps would take:", "",
+                    "| layout | precision | steps/s | GFLOP/s | hours for 100k steps |", "|---|---|---|---|---|"]
+            for r in est["rows"]:
+                out.append(f"| {r['layout']} | {r['precision']} | {r['steps_per_s']:.2f} | "
+                           f"{r['steps_per_s'] * work:.0f} | {r['hours_for_100k']:.1f} |")
+            out += ["", f"One hour for 100k steps needs {100_000 * work / 3600:.0f} GFLOP/s of DT's {work:.1f} GFLOP "
+                    "per step, sustained.", ""]
     if ev:
         command = display_command(ev.get("command", "python bench/eval_throughput.py")) + \
             " --json bench/results/eval_throughput.json"
