@@ -21,12 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, ROOT, dataset_path, machine, write_atomic  # noqa: E402
-
-HEADS = {  # head -> seqrl train options, as bench/quality.py trains it
-    "dt": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start"],
-    "rvs-r": ["--algo", "rvs-r"],
-    "bc": ["--algo", "bc"],
-}
+from quality import HEADS  # noqa: E402  (each head trains as bench/quality.py trains it)
 
 
 def spearman(a: np.ndarray, b: np.ndarray) -> float:

@@ -51,15 +51,10 @@ def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
 
 def dropout_keep(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
     """The bool keep mask of `dropout` for a tensor of `shape`: the random draws `dropout` makes."""
-    return ~dropout_drop(shape, p, device)
-
-
-def dropout_drop(shape: torch.Size, p: float, device: torch.device) -> torch.Tensor:
-    """The bool mask of the elements `dropout` zeroes (True = dropped), from the same draws as dropout_keep."""
     numel = int(np.prod(shape))
     words = torch.empty((numel + 3) // 4, dtype=torch.int64, device=device).random_(-2**63, 2**63 - 1)
     lanes = words.view(torch.int16)[:numel].view(shape)  # uniform on [-2**15, 2**15)
-    return lanes < round(p * DROPOUT_LANES) - DROPOUT_LANES // 2
+    return lanes >= round(p * DROPOUT_LANES) - DROPOUT_LANES // 2
 
 
 def dropout_scale(p: float) -> float:
@@ -93,14 +88,14 @@ class DroppedAttention(torch.autograd.Function):
         keep = dropout_keep(torch.Size((b, heads, lq, k.shape[2])), p, q.device).view(torch.uint8).flatten(0, 1)
         qs, k3, v3 = (q * scale).flatten(0, 1), k.flatten(0, 1), v.flatten(0, 1)  # [B * heads, L, hd]
         out = torch.empty_like(qs)
-        blocks = DroppedAttention.blocks(allowed)
+        chunks, blocks = DroppedAttention.chunks(q, k), DroppedAttention.blocks(allowed)
         with torch.autocast(q.device.type, enabled=False):
-            for rows, hr in DroppedAttention.chunks(q, k):
+            for rows, hr in chunks:
                 for qb, kn in blocks:
                     weights = DroppedAttention.weights(qs[hr, qb], k3[hr, :kn], allowed[rows, :, qb, :kn])
                     out[hr, qb] = torch.bmm(weights.mul_(keep[hr, qb, :kn]), v3[hr, :kn])
         ctx.save_for_backward(qs, k3, v3, allowed, keep)
-        ctx.scale, ctx.inv, ctx.blocks = scale, dropout_scale(p), blocks
+        ctx.scale, ctx.inv, ctx.chunks, ctx.blocks = scale, dropout_scale(p), chunks, blocks
         return out.mul_(ctx.inv).view(b, heads, lq, hd)
 
     @staticmethod
@@ -109,7 +104,7 @@ class DroppedAttention(torch.autograd.Function):
         grad = (grad * ctx.inv).flatten(0, 1)  # the gradient at (dropped weights) @ v
         dq, dk, dv = torch.empty_like(qs), torch.zeros_like(k), torch.zeros_like(v)
         with torch.autocast(qs.device.type, enabled=False):
-            for rows, hr in DroppedAttention.chunks(grad.view(allowed.shape[0], -1, *grad.shape[1:]), k):
+            for rows, hr in ctx.chunks:
                 for qb, kn in ctx.blocks:
                     weights = DroppedAttention.weights(qs[hr, qb], k[hr, :kn], allowed[rows, :, qb, :kn])
                     kept = keep[hr, qb, :kn]

@@ -163,18 +163,18 @@ class TrajectoryTransformer(HeadModel):
 
     def _action_mse(self, logits: torch.Tensor, joined: torch.Tensor, cols: torch.Tensor,
                     weight: torch.Tensor) -> torch.Tensor:
-        """Squared error in [-1, 1] units of the argmax bins' centres at the target tokens with weight 1.
+        """Squared error in [-1, 1] units of the argmax bins' centres at the action tokens with weight 1.
 
-        logits [B, L - 1, N]; joined [B, K, D] true values; cols, weight [B * (L - 1)] per target token."""
+        logits [B, L - 1, N]; joined [B, K, D] true values; cols, weight [B * (L - 1)] per target token. The
+        picked tokens are whole steps' actions in order (a valid step's action tokens all follow a valid
+        token), so they group into [n, act_dim] rows for UnitActions."""
         pick = weight.bool()
-        target_cols = cols[pick]
-        predicted = self.bin_centres[target_cols, logits.reshape(-1, logits.shape[-1]).argmax(-1)[pick]]
+        if not pick.any():
+            return joined.new_zeros(())
+        predicted = self.bin_centres[cols[pick], logits.reshape(-1, logits.shape[-1]).argmax(-1)[pick]]
         true = joined.reshape(len(joined), -1)[:, 1:].reshape(-1)[pick]
-        j = target_cols - self.spec.obs_dim  # action dimension of each target
-        if self.units.bounded:
-            low, high = self.units.low[j], self.units.high[j]
-            predicted, true = ((2 * (x.float() - low) / (high - low) - 1).clamp(-1, 1) for x in (predicted, true))
-        return ((predicted.float() - true.float()) ** 2).mean() if len(j) else joined.new_zeros(())
+        predicted, true = (self.units.to_unit(x.float().view(-1, self.spec.act_dim)) for x in (predicted, true))
+        return ((predicted - true) ** 2).mean()
 
 
 class KVBuffer:
