@@ -266,7 +266,7 @@ def main() -> None:
                            "policy_us_per_env_step": 1e6 * (stream.total_seconds - stream.env_step_seconds)
                            / sum(stream.lengths),
                            "model_mflop_per_env_step": dt_stream_flops(banded.cfg.embed_dim, banded.cfg.n_layer,
-                                                                       banded.new_cache(1).size) / 1e6,
+                                                                       banded.new_stream(1).cache.size) / 1e6,
                            "env_us_per_env_step": 1e6 * stream.env_step_seconds / sum(stream.lengths),
                            "exactness": stream_exactness(banded, env_id, 4 if args.quick else 8,
                                                          100 if args.quick else 300),

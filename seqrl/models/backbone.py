@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -214,9 +214,14 @@ def _linear(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return torch.addmm(conv.bias, x.reshape(-1, x.shape[-1]), conv.weight).view(*x.shape[:-1], -1)
 
 
+def layer_norm_args(ln: nn.LayerNorm) -> tuple:
+    """F.layer_norm's arguments after the input, for a LayerNorm module."""
+    return ln.normalized_shape, ln.weight, ln.bias, ln.eps
+
+
 def _norm(ln: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
-    """The LayerNorm module's computation, without a module call (the stream runs ~10 per env step)."""
-    return F.layer_norm(x, ln.normalized_shape, ln.weight, ln.bias, ln.eps)
+    """The LayerNorm module's computation, without a module call."""
+    return F.layer_norm(x, *layer_norm_args(ln))
 
 
 def _qkv(attn: nn.Module, y: torch.Tensor, queries: Optional[torch.Tensor | slice]) -> tuple[torch.Tensor, ...]:
@@ -307,19 +312,48 @@ def gpt2_extend(
     return _norm(gpt.ln_f, x)
 
 
+class StreamBlock(NamedTuple):
+    """One GPT2Block's parameters for gpt2_stream(), read once instead of through module attributes at every
+    call. They are the module's own tensors, so in-place updates (an optimizer step, load_state_dict, .to())
+    show through."""
+
+    ln_1: tuple  # F.layer_norm's (normalized_shape, weight, bias, eps)
+    attn_weight: torch.Tensor  # [H, 3H] (Conv1D: y @ weight + bias)
+    attn_bias: torch.Tensor  # [3H]
+    proj_weight: torch.Tensor  # [H, H]
+    proj_bias: torch.Tensor  # [H]
+    ln_2: tuple
+    fc_weight: torch.Tensor  # [H, 4H]
+    fc_bias: torch.Tensor  # [4H]
+    out_weight: torch.Tensor  # [4H, H]
+    out_bias: torch.Tensor  # [H]
+    act: nn.Module
+
+
+def stream_block(block: nn.Module) -> StreamBlock:
+    attn, mlp = block.attn, block.mlp
+    return StreamBlock(layer_norm_args(block.ln_1), attn.c_attn.weight, attn.c_attn.bias, attn.c_proj.weight,
+                       attn.c_proj.bias, layer_norm_args(block.ln_2), mlp.c_fc.weight, mlp.c_fc.bias,
+                       mlp.c_proj.weight, mlp.c_proj.bias, mlp.act)
+
+
 class SlidingCache:
     """Keys and values of every block for the latest tokens of each batch row: a stream's memory.
 
     For a model whose tokens see only the `band` latest tokens (causal_mask(band=...)), fed `n` tokens
     per gpt2_stream() call. A ring of slots per row (a multiple of n, at least band + n - 1): each call
     writes its n tokens over the oldest ones in place, so nothing is shifted. A cleared row restarts at
-    the slot the other rows write next, so rows that step together keep writing the same slots.
+    the slot the other rows write next, so rows that step together keep writing the same slots. Holds the
+    model's blocks as StreamBlocks, the weights it streams through.
     """
 
     def __init__(self, gpt: GPT2Model, batch: int, band: int, n: int):
         heads, hd = gpt.config.n_head, gpt.config.n_embd // gpt.config.n_head
         weight = gpt.h[0].attn.c_attn.weight  # the cache lives where the model does, in its dtype
         device, dtype = weight.device, weight.dtype
+        self.blocks = [stream_block(block) for block in gpt.h]
+        self.ln_f = layer_norm_args(gpt.ln_f)
+        self.heads, self.scaling = heads, gpt.h[0].attn.scaling
         self.band, self.n = band, n
         self.size = -(-(band + n - 1) // n) * n
         shape = (batch, heads, self.size, hd)
@@ -341,20 +375,21 @@ class SlidingCache:
 
 
 def gpt2_stream(
-    gpt: GPT2Model,
     x: torch.Tensor,  # [M, n, H] the next n embedded tokens of each row, position embedding added
     valid: torch.Tensor,  # [M, n] bool: real token (False: padding, never attended to by others)
     cache: SlidingCache,  # keys/values of earlier tokens; updated in place
     rows: Optional[np.ndarray] = None,  # [M] int64 cache rows of the M batch rows (None: all, in order)
 ) -> torch.Tensor:
-    """Output (after ln_f) at the last of the n new tokens.  -> [M, H]   (eval mode: no dropout)
+    """Output (after ln_f) at the last of the n new tokens, through the cache's blocks.  -> [M, H]
+    (eval mode: no dropout)
 
     Every block writes the new tokens' keys/values over the row's oldest slots and attends over the
     ring, each token to the cache.band latest tokens (itself included); the last block computes only
     the last token. Exact: the arithmetic of gpt2_forward() with causal_mask(band=cache.band) over
-    the whole history, up to float summation order.
+    the whole history, up to float summation order. The residual stream stays [M * n, H], so each
+    projection is one addmm.
     """
-    m, n, _ = x.shape
+    m, n, h = x.shape
     if n != cache.n:
         raise ValueError(f"this cache takes {cache.n} tokens per call; got {n}")
     dev = x.device
@@ -372,21 +407,31 @@ def gpt2_stream(
         cache.valid[pick[:, None], at] = valid
         which = torch.as_tensor(start // n, device=dev)
         reach, itself = cache.reach[which], cache.itself[which]  # [M, n, size]
-    allowed = (reach & cache.valid[pick][:, None] | itself)[:, None]  # [M, 1, n, size]
-    last = len(gpt.h) - 1
-    for i, block in enumerate(gpt.h):
-        q, k, v = _qkv(block.attn, _norm(block.ln_1, x), None if i < last else slice(n - 1, None))
+    allowed = reach & cache.valid[pick][:, None] | itself  # [M, n, size]
+    # additive: CPU attention takes a float mask faster than a bool one
+    allowed = torch.zeros(allowed.shape, dtype=x.dtype, device=dev).masked_fill_(~allowed, float("-inf"))[:, None]
+    heads, last = cache.heads, len(cache.blocks) - 1
+    x = x.reshape(m * n, h)
+    for i, (ln_1, wa, ba, wp, bp, ln_2, wf, bf, wo, bo, act) in enumerate(cache.blocks):
+        qkv = torch.addmm(ba, F.layer_norm(x, *ln_1), wa).view(m, n, 3, heads, -1)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # [M, heads, n, hd] each
         keys, values = cache.keys[i], cache.values[i]
         if aligned:
             keys[pick, :, at], values[pick, :, at] = k, v
         else:
             keys[pick[:, None], :, at], values[pick[:, None], :, at] = k.transpose(1, 2), v.transpose(1, 2)
-        x = _attend(block, x if i < last else x[:, -1:], q, keys[pick], values[pick],
-                    allowed if i < last else allowed[:, :, -1:], False)
+        if rows is not None:
+            keys, values = keys[pick], values[pick]
+        mask = allowed
+        if i == last:  # only the last token's output is wanted
+            q, mask, x = q[:, :, -1:], allowed[:, :, -1:], x.view(m, n, h)[:, -1]
+        o = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask, scale=cache.scaling)
+        x = torch.addmm(bp, o.transpose(1, 2).reshape(-1, h), wp).add_(x)
+        x = torch.addmm(bo, act(torch.addmm(bf, F.layer_norm(x, *ln_2), wf)), wo).add_(x)
     cache.next[slice(None) if rows is None else rows] = (start + n) % cache.size
     if aligned and m == cache.valid.shape[0]:  # a call for every row sets the slot a cleared row restarts at
         cache.clock = (p0 + n) % cache.size
-    return _norm(gpt.ln_f, x[:, -1])
+    return F.layer_norm(x, *cache.ln_f)
 
 
 def gpt2_init(module: nn.Module, std: float = 0.02) -> None:

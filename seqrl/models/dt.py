@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Callable, NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -20,6 +20,7 @@ from seqrl.models.backbone import (
     gpt2_forward,
     gpt2_init,
     gpt2_stream,
+    layer_norm_args,
 )
 from seqrl.models.base import HeadModel, HeadOutput
 from seqrl.models.dt_config import DTConfig
@@ -164,7 +165,7 @@ class DecisionTransformer(HeadModel):
     @torch.no_grad()
     def act_streaming(
         self,
-        cache: SlidingCache,  # from new_cache(); updated in place
+        stream: "DTStream",  # from new_stream(); its cache is updated in place
         rows: Optional[np.ndarray],  # [M] int64 cache rows (None: all, in order)
         prev_actions: torch.Tensor,  # [M, act_dim] raw (or [M] int64): the previous step's action
         observations: torch.Tensor,  # [M, *input_shape] raw
@@ -173,12 +174,74 @@ class DecisionTransformer(HeadModel):
         first: torch.Tensor,  # [M] bool: an episode's first step (no previous action)
     ) -> torch.Tensor:
         """act() for a banded model, streamed: feeds a_{t-1}, R_t, s_t through the cache.  -> [M, act_dim] or [M]"""
-        new = self.step_tokens(prev_actions, observations, returns_to_go, timesteps)  # [M, 3, H]
-        valid = torch.stack([~first, torch.ones_like(first), torch.ones_like(first)], 1)  # [M, 3]
-        return self.env_action(gpt2_stream(self.gpt, new, valid, cache, rows))
+        new = stream.tokens(prev_actions, observations, returns_to_go, timesteps)  # [M, 3, H]
+        valid = torch.ones(new.shape[:2], dtype=torch.bool, device=new.device)  # [M, 3]
+        valid[:, 0] = ~first
+        return self.env_action(gpt2_stream(new, valid, stream.cache, rows))
 
-    def new_cache(self, batch: int) -> SlidingCache:
-        """Key/value memory for streaming `batch` episodes through a banded model (act_streaming)."""
+    def new_stream(self, batch: int) -> "DTStream":
+        """The state for streaming `batch` episodes through a banded model (act_streaming), made from the
+        weights as they are now."""
         if self.band is None:
             raise SeqrlError("streaming needs a model trained with --attention-band")
-        return SlidingCache(self.gpt, batch, self.band, 3)
+        folds = isinstance(self.embed_state, nn.Linear) and not self.spec.discrete
+        tokens = FoldedStepTokens(self) if folds else self.step_tokens
+        return DTStream(SlidingCache(self.gpt, batch, self.band, 3), tokens)
+
+
+class FoldedStepTokens:
+    """step_tokens() for vector observations and continuous actions as one product, one table row and one LayerNorm.
+
+    Everything before the LayerNorm is affine in (a_{t-1}, R_t, s_t): the action's unit mapping, the return
+    scale, the state normalization and the three embeddings fold into one [act_dim + 1 + obs_dim, 3H] map,
+    and the timestep embeddings of (t - 1, t, t) with the map's bias into a [max_ep_len + 1, 3H] table
+    (row t; the last row serves every later t, as step_tokens' clamp does). GPT-2's position bias joins the
+    LayerNorm's bias. Equal to step_tokens() up to float rounding (tested), except that to_unit's clip is not
+    applied to a previous action outside the bounds: a stream feeds back its own actions, which lie within
+    them. Copies the weights: a snapshot of the model when it is made.
+    """
+
+    def __init__(self, model: DecisionTransformer):
+        h, spec = model.cfg.embed_dim, model.spec
+        act_dim, obs_dim, max_len = spec.act_dim, spec.obs_dim, spec.max_ep_len
+        with torch.no_grad():
+            wa, ws = model.embed_action.weight, model.embed_state.weight / model.state_std  # [H, act_dim], [H, obs_dim]
+            if model.units.bounded:  # to_unit(a) = a * a_scale + a_shift
+                a_scale = 2 / (model.units.high - model.units.low)
+                a_shift = -model.units.low * a_scale - 1
+            else:
+                a_scale = torch.ones(act_dim, dtype=wa.dtype, device=wa.device)
+                a_shift = torch.zeros_like(a_scale)
+            weight = torch.zeros(act_dim + 1 + obs_dim, 3 * h, dtype=wa.dtype, device=wa.device)
+            weight[:act_dim, :h] = (wa * a_scale).T
+            weight[act_dim, h:2 * h] = model.embed_return.weight[:, 0] / model.cfg.return_scale
+            weight[act_dim + 1:, 2 * h:] = ws.T
+            bias = torch.cat([model.embed_action.bias + wa @ a_shift, model.embed_return.bias,
+                              model.embed_state.bias - ws @ model.state_mean])
+            time = model.embed_timestep.weight  # [max_ep_len, H]
+            t = torch.arange(max_len + 1, device=time.device)
+            now = time[t.clamp(max=max_len - 1)]
+            self.table = torch.cat([time[(t - 1).clamp(0, max_len - 1)], now, now], 1) + bias  # [max_ep_len + 1, 3H]
+            self.weight = weight  # [act_dim + 1 + obs_dim, 3H]
+            shape, ln_weight, ln_bias, eps = layer_norm_args(model.embed_ln)
+            self.ln = shape, ln_weight.clone(), ln_bias + model.gpt.wpe.weight[0], eps
+        self.last = max_len
+
+    def __call__(
+        self,
+        prev_actions: torch.Tensor,  # [M, act_dim] raw: a_{t-1}
+        observations: torch.Tensor,  # [M, obs_dim] raw: s_t
+        returns_to_go: torch.Tensor,  # [M] raw: R_t
+        timesteps: torch.Tensor,  # [M] int64: t
+    ) -> torch.Tensor:
+        """The tokens a_{t-1}, R_t, s_t.  -> [M, 3, H]"""
+        inputs = torch.cat([prev_actions, returns_to_go[:, None], observations], 1)
+        x = torch.addmm(self.table[timesteps.clamp(max=self.last)], inputs, self.weight)
+        return F.layer_norm(x.view(len(x), 3, -1), *self.ln)
+
+
+class DTStream(NamedTuple):
+    """A banded DT's rollout state: the key/value cache and the step embedding that feeds it."""
+
+    cache: SlidingCache
+    tokens: Callable[..., torch.Tensor]  # step_tokens(), or its FoldedStepTokens

@@ -98,12 +98,13 @@ class DTWindowPolicy:
 
 
 class DTStreamPolicy:
-    """Batched rollout of a banded DT through a sliding key/value cache; keeps only the previous action."""
+    """Batched rollout of a banded DT through a sliding key/value cache; keeps only the previous action.
+    Streams the model's weights as they were when the policy was made."""
 
     def __init__(self, model: DecisionTransformer, num_envs: int):
         self.model = model.eval()
         self.n = num_envs
-        self.cache = model.new_cache(num_envs)
+        self.stream = model.new_stream(num_envs)
         spec = model.spec
         self.prev_action = torch.zeros(num_envs, dtype=torch.int64) if spec.discrete else torch.zeros(
             num_envs, spec.act_dim)  # [num_envs, act_dim] or [num_envs]: a_{t-1}
@@ -113,7 +114,7 @@ class DTStreamPolicy:
         """Start new episodes in `slots` ([M] indices) with commanded returns `targets` ([M])."""
         slots = np.asarray(slots)
         self.prev_action[torch.as_tensor(slots)] = 0
-        self.cache.clear(slots)
+        self.stream.cache.clear(slots)
         self.targets.reset(targets, slots)
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
@@ -125,7 +126,9 @@ class DTStreamPolicy:
         inputs = (self.prev_action[s], observation_tensor(obs), rtg,
                   torch.from_numpy(self.targets.t[slots]), torch.from_numpy(first))
         dev = self.model.state_mean.device
-        action = self.model.act_streaming(self.cache, None if every else slots, *(x.to(dev) for x in inputs)).cpu()
+        if dev.type != "cpu":
+            inputs = tuple(x.to(dev) for x in inputs)
+        action = self.model.act_streaming(self.stream, None if every else slots, *inputs).cpu()
         self.prev_action[s] = action.to(self.prev_action.dtype)
         self.targets.t[slots] += 1
         return action.numpy()
