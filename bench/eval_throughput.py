@@ -6,15 +6,21 @@ step, two ways, both exact: (1) a paper DT, recomputing its K-step window (its w
 also copied into the peer); (2) a DT trained with --attention-band (--banded-model), streamed through a
 sliding key/value cache that computes each token once. Same architecture and size throughout (random
 weights where no model is given); the stream's actions are checked against recomputing its training
-window at every step.
+window at every step. With --baseline DIR (a checkout of earlier code), the streamed evaluation runs under
+both codes in turn, each in its own process, --repeats times, and the medians of its env.step share and
+rate are reported side by side.
 
-    python bench/eval_throughput.py [--quick] [--num-envs 16] [--threads 1] [--json FILE]
+    python bench/eval_throughput.py [--quick] [--num-envs 16] [--threads 1] [--baseline DIR] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Optional
@@ -36,7 +42,7 @@ from common import (  # noqa: E402
 
 from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.evaluation.rollout import rollout  # noqa: E402
-from seqrl.hub import from_pretrained  # noqa: E402
+from seqrl.hub import from_pretrained, save_pretrained  # noqa: E402
 from seqrl.models.dt import DecisionTransformer, DTConfig
 from seqrl.models.transformers_dt import to_transformers  # noqa: E402
 from seqrl.policies.dt import DTStreamPolicy, dt_policy  # noqa: E402
@@ -204,6 +210,38 @@ def policy_call_profile(model: DecisionTransformer, num_envs: int, calls: int = 
             "us_per_torch_call": us / Count.calls}
 
 
+STREAMED_EVAL = """
+import json, sys, torch
+from seqrl.evaluation.rollout import rollout
+from seqrl.hub import from_pretrained
+from seqrl.policies.dt import dt_policy
+model, episodes, num_envs, threads = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+torch.set_num_threads(threads)
+res = rollout(dt_policy(from_pretrained(model), num_envs), "Hopper-v5", episodes, target=3600.0, num_envs=num_envs,
+              seed=0)
+print(json.dumps({"env_step_share": res.env_step_seconds / res.total_seconds,
+                  "env_steps_per_s": sum(res.lengths) / res.total_seconds}))
+"""
+
+
+def streamed_vs_baseline(model_dir: str, baseline: str, episodes: int, num_envs: int, threads: int,
+                         repeats: int) -> dict:
+    """The streamed evaluation of one saved banded model under this code and under `baseline`, alternating,
+    each run in a fresh process with that checkout first on the path. -> medians and every run."""
+    roots = {"seqrl": str(Path(__file__).resolve().parents[1]), "baseline": str(Path(baseline).resolve())}
+    runs: dict[str, list[dict]] = {name: [] for name in roots}
+    for _ in range(repeats):
+        for name, root in roots.items():
+            env = {**os.environ, "PYTHONPATH": root}
+            out = subprocess.run([sys.executable, "-c", STREAMED_EVAL, model_dir, str(episodes), str(num_envs),
+                                  str(threads)], cwd=root, env=env, capture_output=True, text=True, check=True)
+            runs[name].append(json.loads(out.stdout.strip().splitlines()[-1]))
+    medians = {name: {k: float(np.median([r[k] for r in rs])) for k in rs[0]} for name, rs in runs.items()}
+    commit = subprocess.run(["git", "-C", baseline, "rev-parse", "--short", "HEAD"], capture_output=True,
+                            text=True).stdout.strip()
+    return {"baseline": commit or baseline, "repeats": repeats, "episodes": episodes, **medians, "runs": runs}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a trained seqrl DT on Hopper-v5 (default: random weights)")
@@ -213,6 +251,8 @@ def main() -> None:
     ap.add_argument("--num-envs", type=int, default=16)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="a few episodes, under a minute")
+    ap.add_argument("--baseline", default=None, help="a checkout of earlier code: its streamed evaluation beside")
+    ap.add_argument("--repeats", type=int, default=3, help="alternating runs per code with --baseline")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -315,6 +355,18 @@ def main() -> None:
     for name, d in result["fast_path_candidates"].items():
         print(f"{name}: actions off the exact recompute by up to {d['max_action_diff']:.1e} "
               f"(median per step {d['median_action_diff']:.1e}); the bar is 1e-3")
+    if args.baseline:
+        with tempfile.TemporaryDirectory() as tmp:
+            model_dir = args.banded_model
+            if model_dir is None:  # the random banded model, saved for the other processes
+                model_dir = str(Path(tmp) / "banded")
+                save_pretrained(banded, model_dir)
+            vs = result["streamed_vs_baseline"] = streamed_vs_baseline(model_dir, args.baseline, episodes, n,
+                                                                       args.threads, args.repeats)
+        print(f"stream, this code vs {vs['baseline']} (median of {vs['repeats']} alternating runs): "
+              f"{100 * vs['seqrl']['env_step_share']:.0f}% vs {100 * vs['baseline']['env_step_share']:.0f}% "
+              f"in env.step, {vs['seqrl']['env_steps_per_s']:.0f} vs {vs['baseline']['env_steps_per_s']:.0f} "
+              "env steps/s")
     write_json(args.json, result)
 
 

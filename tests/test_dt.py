@@ -9,7 +9,7 @@ from seqrl.data.spec import DataSpec
 from seqrl.data.windows import FlatEpisodes, WindowSampler
 from seqrl.errors import SeqrlError
 from seqrl.hub import from_pretrained, save_pretrained
-from seqrl.models.dt import DecisionTransformer, DTConfig, FoldedStepTokens
+from seqrl.models.dt import DecisionTransformer, DTConfig, FoldedEnds
 from seqrl.policies.dt import dt_policy
 from seqrl.training.trainer import fit
 from tests.conftest import TINY_DT, make_episode
@@ -144,9 +144,10 @@ def test_policy_matches_model_on_the_same_window(synthetic):
 
 
 @pytest.mark.parametrize("bounds", [([-2.0, 0.0], [0.5, 3.0]), ([-np.inf] * 2, [np.inf] * 2)])
-def test_folded_step_tokens_equal_step_tokens(bounds):
+def test_folded_stream_ends_equal_step_tokens_and_env_action(bounds):
     """The stream's folded embedding of a_{t-1}, R_t, s_t matches step_tokens, at the first step (t = 0: the
-    a-token takes time 0) and past the timestep table's end (clamped), with bounded and unbounded actions."""
+    a-token takes time 0) and past the timestep table's end (clamped), and its action output env_action,
+    with bounded and unbounded actions."""
     spec = DataSpec(obs_shape=[3], act_dim=2, discrete=False, action_low=bounds[0], action_high=bounds[1],
                     state_mean=[0.5, -1.0, 2.0], state_std=[2.0, 0.5, 1.5], max_ep_len=9, env_id="test")
     torch.manual_seed(0)
@@ -159,9 +160,13 @@ def test_folded_step_tokens_equal_step_tokens(bounds):
     low, high = (torch.tensor(b).clamp(-3, 3) for b in bounds)
     prev = low + (high - low) * torch.rand(6, 2, generator=g)
     obs, rtg = torch.randn(6, 3, generator=g) * 3, torch.randn(6, generator=g) * 100
+    hidden = torch.randn(6, 16, generator=g)
     with torch.no_grad():
-        ref = model.step_tokens(prev, obs, rtg, t)
-    torch.testing.assert_close(FoldedStepTokens(model)(prev, obs, rtg, t), ref, atol=1e-5, rtol=1e-5)
+        ref, ref_actions = model.step_tokens(prev, obs, rtg, t), model.env_action(hidden)
+    folded = FoldedEnds(model)
+    torch.testing.assert_close(folded.tokens(prev, obs, rtg, t), ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(folded.actions(hidden), ref_actions, atol=1e-5, rtol=1e-5)
+    assert ref_actions.std() > 0.1  # the actions are not all at the bounds: the check has power
 
 
 BANDED = DTConfig(embed_dim=16, n_layer=2, n_head=2, dropout=0.1, context_len=6, attention_band=3)

@@ -77,6 +77,7 @@ class EnvSlots:
                  max_episode_steps: Optional[int], render: bool):
         self.envs = [make_env(env_id, env_kwargs, max_episode_steps,
                               render_mode="rgb_array" if render and i == 0 else None) for i in range(num_envs)]
+        self.spaces = [env.observation_space for env in self.envs]  # read once: wrappers forward the attribute
         self.frame_stack = frame_stack_of(self.envs[0])
         self.episodes, self.seed, self.render = episodes, seed, render
         self.episode_of = np.full(num_envs, -1)  # [num_envs] episode each slot is running (-1: idle)
@@ -95,7 +96,7 @@ class EnvSlots:
             self.episode_of[slot] = self.next_episode
             t0 = time.perf_counter()
             raw, _ = self.envs[slot].reset(seed=self.seed + self.next_episode)
-            self.obs[slot] = split_observation(raw, self.envs[slot].observation_space)
+            self.obs[slot] = split_observation(raw, self.spaces[slot])
             self.env_seconds += time.perf_counter() - t0
             if self.render and self.next_episode == 0:
                 self.frames.append(render_frame(self.envs[slot]))
@@ -109,7 +110,7 @@ class EnvSlots:
         self.env_seconds += time.perf_counter() - t0
         if self.render and self.episode_of[slot] == 0:
             self.frames.append(render_frame(self.envs[slot]))
-        self.obs[slot] = split_observation(next_obs, self.envs[slot].observation_space)
+        self.obs[slot] = split_observation(next_obs, self.spaces[slot])
         return float(reward), bool(terminated), bool(truncated), info
 
     def close(self) -> None:

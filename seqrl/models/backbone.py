@@ -359,18 +359,24 @@ class SlidingCache:
         shape = (batch, heads, self.size, hd)
         self.keys = [torch.zeros(shape, device=device, dtype=dtype) for _ in gpt.h]  # per block [B, heads, size, hd]
         self.values = [torch.zeros(shape, device=device, dtype=dtype) for _ in gpt.h]
-        self.valid = torch.zeros(batch, self.size, dtype=torch.bool, device=device)  # [B, size]: a real token
-        self.next = np.zeros(batch, dtype=np.int64)  # [B] slot of each row's next write (a multiple of n)
-        self.clock = 0  # the slot the rows of the latest call write next
-        # which slots the n tokens written from slot p see, for each of the size / n write positions p:
-        # age 0 is the token itself, ages below band its reach (when the slot holds a real token)
+        # attention masks are additive (CPU attention takes a float mask faster than a bool one), in two parts:
+        # per slot, 0 for a real token and the dtype's minimum for an empty slot or padding: finite, so a
+        # padding token that sees nothing real still computes finite values, which no real token sees ...
+        self.zero = torch.zeros((), device=device, dtype=dtype)
+        self.unseen = torch.tensor(torch.finfo(dtype).min, device=device, dtype=dtype)
+        self.key_bias = self.unseen.expand(batch, self.size).clone()  # [B, size]
+        # ... and per write position p (size / n of them), which slots the n tokens written from p reach:
+        # 0 for ages 0 (the token itself) to band - 1, -inf beyond
         query = torch.arange(0, self.size, n, device=device)[:, None] + torch.arange(n, device=device)
         age = (query[:, :, None] - torch.arange(self.size, device=device)) % self.size  # [size / n, n, size]
-        self.reach, self.itself = age < band, age == 0
+        self.reach_bias = torch.zeros(age.shape, device=device, dtype=dtype).masked_fill_(age >= band, -torch.inf)
+        self.reach_bias = self.reach_bias[:, None]  # [size / n, 1 (heads), n, size]
+        self.next = np.zeros(batch, dtype=np.int64)  # [B] slot of each row's next write (a multiple of n)
+        self.clock = 0  # the slot the rows of the latest call write next
 
     def clear(self, rows: np.ndarray) -> None:
         """Forget the history of `rows` ([M] int64), e.g. at an episode start."""
-        self.valid[torch.as_tensor(rows, device=self.valid.device)] = False
+        self.key_bias[torch.as_tensor(rows, device=self.key_bias.device)] = self.unseen
         self.next[rows] = self.clock
 
 
@@ -397,19 +403,17 @@ def gpt2_stream(
     p0 = int(start[0])
     aligned = bool((start == p0).all())  # the common case: the rows write the same slots
     pick = slice(None) if rows is None else torch.as_tensor(rows, device=dev)  # rows of the cache
+    bias = torch.where(valid, cache.zero, cache.unseen)  # [M, n]
     if aligned:
         at = slice(p0, p0 + n)
-        cache.valid[pick, at] = valid
-        reach, itself = cache.reach[p0 // n], cache.itself[p0 // n]  # [n, size]
+        cache.key_bias[pick, at] = bias
+        reach = cache.reach_bias[p0 // n]  # [1, n, size]
     else:
         at = torch.as_tensor(start, device=dev)[:, None] + torch.arange(n, device=dev)  # [M, n]
         pick = torch.arange(m, device=dev) if rows is None else pick
-        cache.valid[pick[:, None], at] = valid
-        which = torch.as_tensor(start // n, device=dev)
-        reach, itself = cache.reach[which], cache.itself[which]  # [M, n, size]
-    allowed = reach & cache.valid[pick][:, None] | itself  # [M, n, size]
-    # additive: CPU attention takes a float mask faster than a bool one
-    allowed = torch.zeros(allowed.shape, dtype=x.dtype, device=dev).masked_fill_(~allowed, float("-inf"))[:, None]
+        cache.key_bias[pick[:, None], at] = bias
+        reach = cache.reach_bias[torch.as_tensor(start // n, device=dev)]  # [M, 1, n, size]
+    allowed = reach + cache.key_bias[pick][:, None, None]  # [M, 1, n, size]
     heads, last = cache.heads, len(cache.blocks) - 1
     x = x.reshape(m * n, h)
     for i, (ln_1, wa, ba, wp, bp, ln_2, wf, bf, wo, bo, act) in enumerate(cache.blocks):
@@ -429,7 +433,7 @@ def gpt2_stream(
         x = torch.addmm(bp, o.transpose(1, 2).reshape(-1, h), wp).add_(x)
         x = torch.addmm(bo, act(torch.addmm(bf, F.layer_norm(x, *ln_2), wf)), wo).add_(x)
     cache.next[slice(None) if rows is None else rows] = (start + n) % cache.size
-    if aligned and m == cache.valid.shape[0]:  # a call for every row sets the slot a cleared row restarts at
+    if aligned and m == len(cache.key_bias):  # a call for every row sets the slot a cleared row restarts at
         cache.clock = (p0 + n) % cache.size
     return F.layer_norm(x, *cache.ln_f)
 

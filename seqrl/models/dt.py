@@ -177,41 +177,50 @@ class DecisionTransformer(HeadModel):
         new = stream.tokens(prev_actions, observations, returns_to_go, timesteps)  # [M, 3, H]
         valid = torch.ones(new.shape[:2], dtype=torch.bool, device=new.device)  # [M, 3]
         valid[:, 0] = ~first
-        return self.env_action(gpt2_stream(new, valid, stream.cache, rows))
+        return stream.actions(gpt2_stream(new, valid, stream.cache, rows))
 
     def new_stream(self, batch: int) -> "DTStream":
         """The state for streaming `batch` episodes through a banded model (act_streaming), made from the
         weights as they are now."""
         if self.band is None:
             raise SeqrlError("streaming needs a model trained with --attention-band")
-        folds = isinstance(self.embed_state, nn.Linear) and not self.spec.discrete
-        tokens = FoldedStepTokens(self) if folds else self.step_tokens
-        return DTStream(SlidingCache(self.gpt, batch, self.band, 3), tokens)
+        cache = SlidingCache(self.gpt, batch, self.band, 3)
+        if isinstance(self.embed_state, nn.Linear) and not self.spec.discrete:
+            folded = FoldedEnds(self)
+            return DTStream(cache, folded.tokens, folded.actions)
+        return DTStream(cache, self.step_tokens, self.env_action)
 
 
-class FoldedStepTokens:
-    """step_tokens() for vector observations and continuous actions as one product, one table row and one LayerNorm.
+class FoldedEnds:
+    """A stream's two ends for vector observations and continuous actions, each folded into a few operations:
+    step_tokens() (one product, one table row and one LayerNorm) and env_action() (one product, tanh and one
+    multiply-add).
 
-    Everything before the LayerNorm is affine in (a_{t-1}, R_t, s_t): the action's unit mapping, the return
-    scale, the state normalization and the three embeddings fold into one [act_dim + 1 + obs_dim, 3H] map,
-    and the timestep embeddings of (t - 1, t, t) with the map's bias into a [max_ep_len + 1, 3H] table
-    (row t; the last row serves every later t, as step_tokens' clamp does). GPT-2's position bias joins the
-    LayerNorm's bias. Equal to step_tokens() up to float rounding (tested), except that to_unit's clip is not
-    applied to a previous action outside the bounds: a stream feeds back its own actions, which lie within
-    them. Copies the weights: a snapshot of the model when it is made.
+    Everything before the embedding LayerNorm is affine in (a_{t-1}, R_t, s_t): the action's unit mapping,
+    the return scale, the state normalization and the three embeddings fold into one [act_dim + 1 + obs_dim,
+    3H] map, and the timestep embeddings of (t - 1, t, t) with the map's bias into a [max_ep_len + 1, 3H]
+    table (row t; the last row serves every later t, as step_tokens' clamp does). GPT-2's position bias joins
+    the LayerNorm's bias; from_unit after the tanh is one multiply-add. Equal to the unfolded methods up to
+    float rounding (tested), except that to_unit's clip is not applied to a previous action outside the
+    bounds: a stream feeds back its own actions, which lie within them. Copies the weights: a snapshot of
+    the model when it is made.
     """
 
     def __init__(self, model: DecisionTransformer):
         h, spec = model.cfg.embed_dim, model.spec
         act_dim, obs_dim, max_len = spec.act_dim, spec.obs_dim, spec.max_ep_len
+        units = model.units
         with torch.no_grad():
             wa, ws = model.embed_action.weight, model.embed_state.weight / model.state_std  # [H, act_dim], [H, obs_dim]
-            if model.units.bounded:  # to_unit(a) = a * a_scale + a_shift
-                a_scale = 2 / (model.units.high - model.units.low)
-                a_shift = -model.units.low * a_scale - 1
+            if units.bounded:  # to_unit(a) = a * a_scale + a_shift; from_unit(u) = u * half + centre
+                a_scale = 2 / (units.high - units.low)
+                a_shift = -units.low * a_scale - 1
+                self.half = (units.high - units.low) / 2
+                self.centre = units.low + self.half
             else:
                 a_scale = torch.ones(act_dim, dtype=wa.dtype, device=wa.device)
                 a_shift = torch.zeros_like(a_scale)
+                self.half, self.centre = a_scale, a_shift
             weight = torch.zeros(act_dim + 1 + obs_dim, 3 * h, dtype=wa.dtype, device=wa.device)
             weight[:act_dim, :h] = (wa * a_scale).T
             weight[act_dim, h:2 * h] = model.embed_return.weight[:, 0] / model.cfg.return_scale
@@ -225,23 +234,30 @@ class FoldedStepTokens:
             self.weight = weight  # [act_dim + 1 + obs_dim, 3H]
             shape, ln_weight, ln_bias, eps = layer_norm_args(model.embed_ln)
             self.ln = shape, ln_weight.clone(), ln_bias + model.gpt.wpe.weight[0], eps
+            self.out_weight = model.predict_action.weight.T.clone()  # [H, act_dim]
+            self.out_bias = model.predict_action.bias.clone()
         self.last = max_len
 
-    def __call__(
+    def tokens(
         self,
         prev_actions: torch.Tensor,  # [M, act_dim] raw: a_{t-1}
         observations: torch.Tensor,  # [M, obs_dim] raw: s_t
         returns_to_go: torch.Tensor,  # [M] raw: R_t
         timesteps: torch.Tensor,  # [M] int64: t
     ) -> torch.Tensor:
-        """The tokens a_{t-1}, R_t, s_t.  -> [M, 3, H]"""
+        """step_tokens(): the tokens a_{t-1}, R_t, s_t.  -> [M, 3, H]"""
         inputs = torch.cat([prev_actions, returns_to_go[:, None], observations], 1)
         x = torch.addmm(self.table[timesteps.clamp(max=self.last)], inputs, self.weight)
         return F.layer_norm(x.view(len(x), 3, -1), *self.ln)
 
+    def actions(self, hidden: torch.Tensor) -> torch.Tensor:
+        """env_action(): hidden [M, H] -> raw actions [M, act_dim]."""
+        return torch.addcmul(self.centre, torch.addmm(self.out_bias, hidden, self.out_weight).tanh_(), self.half)
+
 
 class DTStream(NamedTuple):
-    """A banded DT's rollout state: the key/value cache and the step embedding that feeds it."""
+    """A banded DT's rollout state: the key/value cache and the two ends that feed it and read it."""
 
     cache: SlidingCache
-    tokens: Callable[..., torch.Tensor]  # step_tokens(), or its FoldedStepTokens
+    tokens: Callable[..., torch.Tensor]  # step_tokens(), or FoldedEnds.tokens
+    actions: Callable[[torch.Tensor], torch.Tensor]  # env_action(), or FoldedEnds.actions

@@ -128,8 +128,10 @@ class DTStreamPolicy:
         dev = self.model.state_mean.device
         if dev.type != "cpu":
             inputs = tuple(x.to(dev) for x in inputs)
-        action = self.model.act_streaming(self.stream, None if every else slots, *inputs).cpu()
-        self.prev_action[s] = action.to(self.prev_action.dtype)
+        action = self.model.act_streaming(self.stream, None if every else slots, *inputs)
+        if dev.type != "cpu":
+            action = action.cpu()
+        self.prev_action[s] = action
         self.targets.t[slots] += 1
         return action.numpy()
 
