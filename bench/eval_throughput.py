@@ -239,7 +239,7 @@ def streamed_vs_baseline(model_dir: str, baseline: str, episodes: int, num_envs:
     medians = {name: {k: float(np.median([r[k] for r in rs])) for k in rs[0]} for name, rs in runs.items()}
     commit = subprocess.run(["git", "-C", baseline, "rev-parse", "--short", "HEAD"], capture_output=True,
                             text=True).stdout.strip()
-    return {"baseline": commit or baseline, "repeats": repeats, "episodes": episodes, **medians, "runs": runs}
+    return {"baseline_commit": commit or baseline, "repeats": repeats, "episodes": episodes, **medians, "runs": runs}
 
 
 def main() -> None:
@@ -363,7 +363,7 @@ def main() -> None:
                 save_pretrained(banded, model_dir)
             vs = result["streamed_vs_baseline"] = streamed_vs_baseline(model_dir, args.baseline, episodes, n,
                                                                        args.threads, args.repeats)
-        print(f"stream, this code vs {vs['baseline']} (median of {vs['repeats']} alternating runs): "
+        print(f"stream, this code vs {vs['baseline_commit']} (median of {vs['repeats']} alternating runs): "
               f"{100 * vs['seqrl']['env_step_share']:.0f}% vs {100 * vs['baseline']['env_step_share']:.0f}% "
               f"in env.step, {vs['seqrl']['env_steps_per_s']:.0f} vs {vs['baseline']['env_steps_per_s']:.0f} "
               "env steps/s")

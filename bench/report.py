@@ -212,6 +212,13 @@ def speed_section(train: dict | None, ev: dict | None, samp: dict | None) -> lis
                         f"env step against {env_us:.0f} us in `env.step`: {100 * env_us / (env_us + steady):.0f}% of "
                         f"the time in the env. Over the whole evaluation the calls step {st['mean_envs_per_call']:.1f} "
                         "envs on average, because the last episodes finish one by one, hence the share in the table."]
+            vs = ev.get("streamed_vs_baseline")
+            if vs:
+                out += ["", f"Against the code of commit {vs['baseline_commit']} on the same model, {vs['episodes']} "
+                        f"episodes, median of {vs['repeats']} alternating runs, each in a fresh process: "
+                        f"{100 * vs['seqrl']['env_step_share']:.0f}% of the wall in `env.step` against "
+                        f"{100 * vs['baseline']['env_step_share']:.0f}%, {vs['seqrl']['env_steps_per_s']:.0f} env "
+                        f"steps/s against {vs['baseline']['env_steps_per_s']:.0f}."]
         else:
             out += ["", f"Speedup {ev['speedup_vs_hf_loop']:.1f}x."]
         if "exact_ceiling_speedup" in ev:
