@@ -331,6 +331,7 @@ class StreamBlock(NamedTuple):
 
 
 def stream_block(block: nn.Module) -> StreamBlock:
+    """A transformers GPT2Block's parameters as a StreamBlock."""
     attn, mlp = block.attn, block.mlp
     return StreamBlock(layer_norm_args(block.ln_1), attn.c_attn.weight, attn.c_attn.bias, attn.c_proj.weight,
                        attn.c_proj.bias, layer_norm_args(block.ln_2), mlp.c_fc.weight, mlp.c_fc.bias,
