@@ -414,7 +414,8 @@ def gpt2_stream(
         pick = torch.arange(m, device=dev) if rows is None else pick
         cache.key_bias[pick[:, None], at] = bias
         reach = cache.reach_bias[torch.as_tensor(start // n, device=dev)]  # [M, 1, n, size]
-    allowed = reach + cache.key_bias[pick][:, None, None]  # [M, 1, n, size]
+    key_bias = cache.key_bias if rows is None else cache.key_bias.index_select(0, pick)  # [M, size]
+    allowed = reach + key_bias[:, None, None]  # [M, 1, n, size]
     heads, last = cache.heads, len(cache.blocks) - 1
     x = x.reshape(m * n, h)
     for i, (ln_1, wa, ba, wp, bp, ln_2, wf, bf, wo, bo, act) in enumerate(cache.blocks):
@@ -425,8 +426,8 @@ def gpt2_stream(
             keys[pick, :, at], values[pick, :, at] = k, v
         else:
             keys[pick[:, None], :, at], values[pick[:, None], :, at] = k.transpose(1, 2), v.transpose(1, 2)
-        if rows is not None:
-            keys, values = keys[pick], values[pick]
+        if rows is not None:  # index_select: cheaper than indexing with a tensor
+            keys, values = keys.index_select(0, pick), values.index_select(0, pick)
         mask = allowed
         if i == last:  # only the last token's output is wanted
             q, mask, x = q[:, :, -1:], allowed[:, :, -1:], x.view(m, n, h)[:, -1]

@@ -123,7 +123,8 @@ class DTStreamPolicy:
         every = all_slots(slots, self.n)
         s = slice(None) if every else torch.as_tensor(slots)
         first, rtg = self.targets.step(last_reward, slots)
-        inputs = (self.prev_action[s], observation_tensor(obs), rtg,
+        prev = self.prev_action if every else self.prev_action.index_select(0, s)
+        inputs = (prev, observation_tensor(obs), rtg,
                   torch.from_numpy(self.targets.t[slots]), torch.from_numpy(first))
         dev = self.model.state_mean.device
         if dev.type != "cpu":
