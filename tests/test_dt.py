@@ -205,8 +205,9 @@ def test_banded_action_ignores_steps_beyond_its_reach(synthetic):
 @pytest.mark.parametrize("weights", ["sharp", "trained"])
 def test_banded_policy_streams_exactly_what_the_training_window_computes(synthetic, tmp_path, weights):
     """The key/value stream gives, at every step, model.act on the context_len-step window ending there
-    (left-padded at the episode start) - also for slots stepped in subsets and reset mid-way. On sharp
-    random weights and on a model trained by fit()."""
+    (left-padded at the episode start) - also for slots stepped in subsets, in any order (the policy
+    reorders its cache rows), and reset mid-way while reordered. On sharp random weights and on a model
+    trained by fit()."""
     if weights == "sharp":
         model = banded_model(synthetic)
     else:
@@ -225,7 +226,10 @@ def test_banded_policy_streams_exactly_what_the_training_window_computes(synthet
     worst, short = 0.0, 0.0
     for t in range(steps):
         slots = np.array([0, 1, 2]) if t % 4 or t < 4 else np.array([0, 2])  # slot 1 skips some steps
-        if t == 12:  # slot 2 starts a new episode
+        if t % 7 == 3:
+            slots = np.array([2, 1])  # slot 0 skips some, and the slots come out of order
+        if t == 13:  # slot 2 starts a new episode, its cache row moved by the subset call before
+            assert policy.row_slot.tolist() == [0, 2, 1]
             policy.reset(np.array([5.0]), np.array([2]))
             history[2], target[2] = [], 5.0
         last = np.array([rewards[t - 1, s] if history[s] else 0.0 for s in slots])

@@ -380,12 +380,20 @@ class SlidingCache:
         self.key_bias[torch.as_tensor(rows, device=self.key_bias.device)] = self.unseen
         self.next[rows] = self.clock
 
+    def reorder(self, order: np.ndarray) -> None:
+        """Row i takes what row order[i] held ([B] int64, a permutation)."""
+        index = torch.as_tensor(order, device=self.key_bias.device)
+        self.keys = [k.index_select(0, index) for k in self.keys]
+        self.values = [v.index_select(0, index) for v in self.values]
+        self.key_bias = self.key_bias.index_select(0, index)
+        self.next = self.next[order]
+
 
 def gpt2_stream(
     x: torch.Tensor,  # [M, n, H] the next n embedded tokens of each row, position embedding added
     valid: torch.Tensor,  # [M, n] bool: real token (False: padding, never attended to by others)
     cache: SlidingCache,  # keys/values of earlier tokens; updated in place
-    rows: Optional[np.ndarray] = None,  # [M] int64 cache rows of the M batch rows (None: all, in order)
+    rows: Optional[np.ndarray | slice] = None,  # [M] int64 cache rows of the M batch rows, or a slice of them
 ) -> torch.Tensor:
     """Output (after ln_f) at the last of the n new tokens, through the cache's blocks.  -> [M, H]
     (eval mode: no dropout)
@@ -400,10 +408,12 @@ def gpt2_stream(
     if n != cache.n:
         raise ValueError(f"this cache takes {cache.n} tokens per call; got {n}")
     dev = x.device
-    start = cache.next if rows is None else cache.next[rows]  # [M]
+    rows = slice(None) if rows is None else rows
+    start = cache.next[rows]  # [M]
     p0 = int(start[0])
     aligned = bool((start == p0).all())  # the common case: the rows write the same slots
-    pick = slice(None) if rows is None else torch.as_tensor(rows, device=dev)  # rows of the cache
+    gathers = not isinstance(rows, slice)  # a slice of rows streams through views of the cache
+    pick = torch.as_tensor(rows, device=dev) if gathers else rows  # rows of the cache
     bias = torch.where(valid, cache.zero, cache.unseen)  # [M, n]
     if aligned:
         at = slice(p0, p0 + n)
@@ -411,10 +421,10 @@ def gpt2_stream(
         reach = cache.reach_bias[p0 // n]  # [1, n, size]
     else:
         at = torch.as_tensor(start, device=dev)[:, None] + torch.arange(n, device=dev)  # [M, n]
-        pick = torch.arange(m, device=dev) if rows is None else pick
+        pick = pick if gathers else torch.arange(len(cache.next), device=dev)[pick]
         cache.key_bias[pick[:, None], at] = bias
         reach = cache.reach_bias[torch.as_tensor(start // n, device=dev)]  # [M, 1, n, size]
-    key_bias = cache.key_bias if rows is None else cache.key_bias.index_select(0, pick)  # [M, size]
+    key_bias = cache.key_bias.index_select(0, pick) if gathers else cache.key_bias[rows]  # [M, size]
     allowed = reach + key_bias[:, None, None]  # [M, 1, n, size]
     heads, last = cache.heads, len(cache.blocks) - 1
     x = x.reshape(m * n, h)
@@ -426,15 +436,17 @@ def gpt2_stream(
             keys[pick, :, at], values[pick, :, at] = k, v
         else:
             keys[pick[:, None], :, at], values[pick[:, None], :, at] = k.transpose(1, 2), v.transpose(1, 2)
-        if rows is not None:  # index_select: cheaper than indexing with a tensor
+        if gathers:  # index_select: cheaper than indexing with a tensor
             keys, values = keys.index_select(0, pick), values.index_select(0, pick)
+        else:
+            keys, values = keys[rows], values[rows]
         mask = allowed
         if i == last:  # only the last token's output is wanted
             q, mask, x = q[:, :, -1:], allowed[:, :, -1:], x.view(m, n, h)[:, -1]
         o = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask, scale=cache.scaling)
         x = torch.addmm(bp, o.transpose(1, 2).reshape(-1, h), wp).add_(x)
         x = torch.addmm(bo, act(torch.addmm(bf, F.layer_norm(x, *ln_2), wf)), wo).add_(x)
-    cache.next[slice(None) if rows is None else rows] = (start + n) % cache.size
+    cache.next[rows] = (start + n) % cache.size
     if aligned and m == len(cache.key_bias):  # a call for every row sets the slot a cleared row restarts at
         cache.clock = (p0 + n) % cache.size
     return F.layer_norm(x, *cache.ln_f)

@@ -166,7 +166,7 @@ class DecisionTransformer(HeadModel):
     def act_streaming(
         self,
         stream: "DTStream",  # from new_stream(); its cache is updated in place
-        rows: Optional[np.ndarray],  # [M] int64 cache rows (None: all, in order)
+        rows: Optional[np.ndarray | slice],  # [M] int64 cache rows, or a leading block of them (None: all)
         prev_actions: torch.Tensor,  # [M, act_dim] raw (or [M] int64): the previous step's action
         observations: torch.Tensor,  # [M, *input_shape] raw
         returns_to_go: torch.Tensor,  # [M] raw

@@ -99,12 +99,18 @@ class DTWindowPolicy:
 
 class DTStreamPolicy:
     """Batched rollout of a banded DT through a sliding key/value cache; keeps only the previous action.
-    Streams the model's weights as they were when the policy was made."""
+    Streams the model's weights as they were when the policy was made.
+
+    The slots of each act() hold the cache's leading rows, in order: when the slots stepped change (the last
+    episodes of a rollout finish one by one), the cache's rows are reordered once, and every call streams a
+    leading block of rows as views instead of gathering them.
+    """
 
     def __init__(self, model: DecisionTransformer, num_envs: int):
         self.model = model.eval()
         self.n = num_envs
         self.stream = model.new_stream(num_envs)
+        self.row_slot = np.arange(num_envs)  # [num_envs] the slot whose stream each cache row holds
         spec = model.spec
         self.prev_action = torch.zeros(num_envs, dtype=torch.int64) if spec.discrete else torch.zeros(
             num_envs, spec.act_dim)  # [num_envs, act_dim] or [num_envs]: a_{t-1}
@@ -114,22 +120,32 @@ class DTStreamPolicy:
         """Start new episodes in `slots` ([M] indices) with commanded returns `targets` ([M])."""
         slots = np.asarray(slots)
         self.prev_action[torch.as_tensor(slots)] = 0
-        self.stream.cache.clear(slots)
+        self.stream.cache.clear(np.argsort(self.row_slot)[slots])
         self.targets.reset(targets, slots)
+
+    def leading_rows(self, slots: np.ndarray) -> Optional[slice]:
+        """Reorder the cache so that `slots` ([M]) hold its first M rows, in order.  -> those rows (None: all)"""
+        m = len(slots)
+        if not np.array_equal(self.row_slot[:m], slots):
+            order = np.concatenate([slots, self.row_slot[~np.isin(self.row_slot, slots)]])  # [num_envs] new rows' slots
+            self.stream.cache.reorder(np.argsort(self.row_slot)[order])
+            self.row_slot = order
+        return None if m == self.n else slice(0, m)
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
         """obs [M, *input_shape], last_reward [M] -> actions [M, act_dim] or [M]. DT ignores an env's goal."""
-        every = all_slots(slots, self.n)
-        s = slice(None) if every else torch.as_tensor(slots)
+        slots = np.asarray(slots)
+        rows = self.leading_rows(slots)
+        s = slice(None) if rows is None else torch.as_tensor(slots)  # rows is None: slots are 0 .. num_envs - 1
         first, rtg = self.targets.step(last_reward, slots)
-        prev = self.prev_action if every else self.prev_action.index_select(0, s)
+        prev = self.prev_action if rows is None else self.prev_action.index_select(0, s)
         inputs = (prev, observation_tensor(obs), rtg,
                   torch.from_numpy(self.targets.t[slots]), torch.from_numpy(first))
         dev = self.model.state_mean.device
         if dev.type != "cpu":
             inputs = tuple(x.to(dev) for x in inputs)
-        action = self.model.act_streaming(self.stream, None if every else slots, *inputs)
+        action = self.model.act_streaming(self.stream, rows, *inputs)
         if dev.type != "cpu":
             action = action.cpu()
         self.prev_action[s] = action
