@@ -408,7 +408,7 @@ def gpt2_stream(
     if n != cache.n:
         raise ValueError(f"this cache takes {cache.n} tokens per call; got {n}")
     dev = x.device
-    rows = slice(None) if rows is None else rows
+    every, rows = rows is None, slice(None) if rows is None else rows
     start = cache.next[rows]  # [M]
     p0 = int(start[0])
     aligned = bool((start == p0).all())  # the common case: the rows write the same slots
@@ -438,7 +438,7 @@ def gpt2_stream(
             keys[pick[:, None], :, at], values[pick[:, None], :, at] = k.transpose(1, 2), v.transpose(1, 2)
         if gathers:  # index_select: cheaper than indexing with a tensor
             keys, values = keys.index_select(0, pick), values.index_select(0, pick)
-        else:
+        elif not every:
             keys, values = keys[rows], values[rows]
         mask = allowed
         if i == last:  # only the last token's output is wanted
