@@ -228,6 +228,8 @@ def test_banded_policy_streams_exactly_what_the_training_window_computes(synthet
         slots = np.array([0, 1, 2]) if t % 4 or t < 4 else np.array([0, 2])  # slot 1 skips some steps
         if t % 7 == 3:
             slots = np.array([2, 1])  # slot 0 skips some, and the slots come out of order
+        if t == 16:
+            slots = np.array([1, 2, 0])  # every slot, out of order
         if t == 13:  # slot 2 starts a new episode, its cache row moved by the subset call before
             assert policy.row_slot.tolist() == [0, 2, 1]
             policy.reset(np.array([5.0]), np.array([2]))

@@ -393,39 +393,35 @@ def gpt2_stream(
     x: torch.Tensor,  # [M, n, H] the next n embedded tokens of each row, position embedding added
     valid: torch.Tensor,  # [M, n] bool: real token (False: padding, never attended to by others)
     cache: SlidingCache,  # keys/values of earlier tokens; updated in place
-    rows: Optional[np.ndarray | slice] = None,  # [M] int64 cache rows of the M batch rows, or a slice of them
 ) -> torch.Tensor:
     """Output (after ln_f) at the last of the n new tokens, through the cache's blocks.  -> [M, H]
     (eval mode: no dropout)
 
-    Every block writes the new tokens' keys/values over the row's oldest slots and attends over the
-    ring, each token to the cache.band latest tokens (itself included); the last block computes only
-    the last token. Exact: the arithmetic of gpt2_forward() with causal_mask(band=cache.band) over
-    the whole history, up to float summation order. The residual stream stays [M * n, H], so each
-    projection is one addmm.
+    The M batch rows are the cache's first M rows (SlidingCache.reorder puts the rows a caller steps
+    there), so the cache is read and written through views. Every block writes the new tokens'
+    keys/values over the row's oldest slots and attends over the ring, each token to the cache.band
+    latest tokens (itself included); the last block computes only the last token. Exact: the arithmetic
+    of gpt2_forward() with causal_mask(band=cache.band) over the whole history, up to float summation
+    order. The residual stream stays [M * n, H], so each projection is one addmm.
     """
     m, n, h = x.shape
     if n != cache.n:
         raise ValueError(f"this cache takes {cache.n} tokens per call; got {n}")
     dev = x.device
-    every, rows = rows is None, slice(None) if rows is None else rows
+    every, rows = m == len(cache.next), slice(0, m)
     start = cache.next[rows]  # [M]
     p0 = int(start[0])
     aligned = bool((start == p0).all())  # the common case: the rows write the same slots
-    gathers = not isinstance(rows, slice)  # a slice of rows streams through views of the cache
-    pick = torch.as_tensor(rows, device=dev) if gathers else rows  # rows of the cache
     bias = torch.where(valid, cache.zero, cache.unseen)  # [M, n]
     if aligned:
-        at = slice(p0, p0 + n)
-        cache.key_bias[pick, at] = bias
+        at, pick = slice(p0, p0 + n), rows
         reach = cache.reach_bias[p0 // n]  # [1, n, size]
     else:
         at = torch.as_tensor(start, device=dev)[:, None] + torch.arange(n, device=dev)  # [M, n]
-        pick = pick if gathers else torch.arange(len(cache.next), device=dev)[pick]
-        cache.key_bias[pick[:, None], at] = bias
+        pick = torch.arange(m, device=dev)[:, None]
         reach = cache.reach_bias[torch.as_tensor(start // n, device=dev)]  # [M, 1, n, size]
-    key_bias = cache.key_bias.index_select(0, pick) if gathers else cache.key_bias[rows]  # [M, size]
-    allowed = reach + key_bias[:, None, None]  # [M, 1, n, size]
+    cache.key_bias[pick, at] = bias
+    allowed = reach + cache.key_bias[rows][:, None, None]  # [M, 1, n, size]
     heads, last = cache.heads, len(cache.blocks) - 1
     x = x.reshape(m * n, h)
     for i, (ln_1, wa, ba, wp, bp, ln_2, wf, bf, wo, bo, act) in enumerate(cache.blocks):
@@ -435,10 +431,8 @@ def gpt2_stream(
         if aligned:
             keys[pick, :, at], values[pick, :, at] = k, v
         else:
-            keys[pick[:, None], :, at], values[pick[:, None], :, at] = k.transpose(1, 2), v.transpose(1, 2)
-        if gathers:  # index_select: cheaper than indexing with a tensor
-            keys, values = keys.index_select(0, pick), values.index_select(0, pick)
-        elif not every:
+            keys[pick, :, at], values[pick, :, at] = k.transpose(1, 2), v.transpose(1, 2)
+        if not every:
             keys, values = keys[rows], values[rows]
         mask = allowed
         if i == last:  # only the last token's output is wanted
@@ -447,7 +441,7 @@ def gpt2_stream(
         x = torch.addmm(bp, o.transpose(1, 2).reshape(-1, h), wp).add_(x)
         x = torch.addmm(bo, act(torch.addmm(bf, F.layer_norm(x, *ln_2), wf)), wo).add_(x)
     cache.next[rows] = (start + n) % cache.size
-    if aligned and m == len(cache.key_bias):  # a call for every row sets the slot a cleared row restarts at
+    if aligned and every:  # a call for every row sets the slot a cleared row restarts at
         cache.clock = (p0 + n) % cache.size
     return F.layer_norm(x, *cache.ln_f)
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from typing import Callable, NamedTuple, Optional
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -165,8 +164,7 @@ class DecisionTransformer(HeadModel):
     @torch.no_grad()
     def act_streaming(
         self,
-        stream: "DTStream",  # from new_stream(); its cache is updated in place
-        rows: Optional[np.ndarray | slice],  # [M] int64 cache rows, or a leading block of them (None: all)
+        stream: "DTStream",  # from new_stream(); its cache is updated in place, its first M rows streamed
         prev_actions: torch.Tensor,  # [M, act_dim] raw (or [M] int64): the previous step's action
         observations: torch.Tensor,  # [M, *input_shape] raw
         returns_to_go: torch.Tensor,  # [M] raw
@@ -177,7 +175,7 @@ class DecisionTransformer(HeadModel):
         new = stream.tokens(prev_actions, observations, returns_to_go, timesteps)  # [M, 3, H]
         valid = torch.ones(new.shape[:2], dtype=torch.bool, device=new.device)  # [M, 3]
         valid[:, 0] = ~first
-        return stream.actions(gpt2_stream(new, valid, stream.cache, rows))
+        return stream.actions(gpt2_stream(new, valid, stream.cache))
 
     def new_stream(self, batch: int) -> "DTStream":
         """The state for streaming `batch` episodes through a banded model (act_streaming), made from the

@@ -123,29 +123,29 @@ class DTStreamPolicy:
         self.stream.cache.clear(np.argsort(self.row_slot)[slots])
         self.targets.reset(targets, slots)
 
-    def leading_rows(self, slots: np.ndarray) -> Optional[slice]:
-        """Reorder the cache so that `slots` ([M]) hold its first M rows, in order.  -> those rows (None: all)"""
+    def lead(self, slots: np.ndarray) -> None:
+        """Reorder the cache so that `slots` ([M]) hold its first M rows, in order: the rows the stream steps."""
         m = len(slots)
         if not np.array_equal(self.row_slot[:m], slots):
             order = np.concatenate([slots, self.row_slot[~np.isin(self.row_slot, slots)]])  # [num_envs] new rows' slots
             self.stream.cache.reorder(np.argsort(self.row_slot)[order])
             self.row_slot = order
-        return None if m == self.n else slice(0, m)
 
     def act(self, obs: np.ndarray, last_reward: np.ndarray, slots: np.ndarray,
             goal: Optional[np.ndarray] = None) -> np.ndarray:
         """obs [M, *input_shape], last_reward [M] -> actions [M, act_dim] or [M]. DT ignores an env's goal."""
         slots = np.asarray(slots)
-        rows = self.leading_rows(slots)
-        s = slice(None) if rows is None else torch.as_tensor(slots)  # rows is None: slots are 0 .. num_envs - 1
+        self.lead(slots)
+        every = all_slots(slots, self.n)
+        s = slice(None) if every else torch.as_tensor(slots)
         first, rtg = self.targets.step(last_reward, slots)
-        prev = self.prev_action if rows is None else self.prev_action.index_select(0, s)
+        prev = self.prev_action if every else self.prev_action.index_select(0, s)
         inputs = (prev, observation_tensor(obs), rtg,
                   torch.from_numpy(self.targets.t[slots]), torch.from_numpy(first))
         dev = self.model.state_mean.device
         if dev.type != "cpu":
             inputs = tuple(x.to(dev) for x in inputs)
-        action = self.model.act_streaming(self.stream, rows, *inputs)
+        action = self.model.act_streaming(self.stream, *inputs)
         if dev.type != "cpu":
             action = action.cpu()
         self.prev_action[s] = action
