@@ -255,6 +255,10 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="alternating runs per code with --baseline")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    if args.repeats < 1:
+        raise SystemExit(f"eval_throughput.py: --repeats must be at least 1; got {args.repeats}")
+    if args.baseline and not (Path(args.baseline) / "seqrl").is_dir():
+        raise SystemExit(f"eval_throughput.py: --baseline {args.baseline} is not a seqrl checkout (no seqrl/ in it)")
     torch.set_num_threads(args.threads)
     episodes = 8 if args.quick else args.episodes
     env_id = "Hopper-v5"
