@@ -1,13 +1,15 @@
 """Planning speed of the Trajectory Transformer: ms per planned env step, with and without the KV cache.
 
-Plans for real Hopper-v5 observations with a paper-size TT (4 layers, 4 heads, embed 128, 100 bins;
-random weights and bins fitted on the shared data unless --model gives a trained one), one env, the
-real context of the previous steps, at beam 32 / horizon 5 and at the paper's beam 128 / horizon 15.
-Both paths plan the same states with the same random state; the uncached one reruns the transformers
-forward over the whole window for every token. Their logits agree to float rounding (printed); a beam
-search of thousands of draws can still break a near-tie the other way, so "same actions" is reported.
+Plans for real Hopper-v5 observations with paper-size TTs (4 layers, 4 heads, embed 128, 100 bins;
+random weights and bins fitted on the shared data unless --model / --banded-model give trained ones),
+one env, the real context of the previous steps, at beam 32 / horizon 5 and at the paper's beam 128 /
+horizon 15. Two forms: the paper's TT (full attention over the window: the cache is recomputed where
+the window moves) and a TT trained with --attention-band 1 (streamed through a sliding cache). Both
+paths plan the same states with the same random state; the uncached one reruns the forward over the
+whole window for every token. Their logits agree to float rounding (printed); a beam search of
+thousands of draws can still break a near-tie the other way, so "same actions" is reported.
 
-    python bench/plan_throughput.py [--quick] [--model DIR] [--threads 1] [--json FILE]
+    python bench/plan_throughput.py [--quick] [--model DIR] [--banded-model DIR] [--threads 1] [--json FILE]
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.data.windows import FlatEpisodes  # noqa: E402
 from seqrl.hub import from_pretrained  # noqa: E402
 from seqrl.models.tt import TrajectoryTransformer, TTConfig  # noqa: E402
-from seqrl.policies.tt import TokenWindow, TTPolicy  # noqa: E402
+from seqrl.policies.tt import TokenStream, TokenWindow, TTPolicy  # noqa: E402
 
 
 def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: int,
@@ -40,7 +42,8 @@ def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: i
     The cached policy drives the episode; after `context` steps (a full context, the steady state)
     each of the next `steps` states is also planned by an uncached policy given the same context and
     random state. Returns (cached ms, uncached ms, whether both chose the same actions, the share of the cached
-    path's time spent recomputing whole windows: at the first token of a plan and wherever the window moves)."""
+    path's time in forwards over a whole window: at the first token of a plan and, for the paper's form,
+    wherever the window moves)."""
     import copy
 
     env = gym.make("Hopper-v5")
@@ -95,6 +98,8 @@ def logit_gap(model: TrajectoryTransformer, rows: int = 64, transitions: int = 3
     prefix = torch.randint(0, n, (rows, model.cfg.plan_window * d + model.spec.obs_dim), generator=g)
     first = torch.zeros(rows, dtype=torch.long)
     fast, slow = (TokenWindow(model, prefix, first, model.cfg.plan_window * d - 1, c) for c in (True, False))
+    if model.band is not None:
+        fast = TokenStream(model, prefix, first)
     gap = 0.0
     with torch.no_grad():
         for _ in range(transitions * d):
@@ -106,46 +111,57 @@ def logit_gap(model: TrajectoryTransformer, rows: int = 64, transitions: int = 3
     return gap
 
 
+def random_model(band: int) -> TrajectoryTransformer:
+    """A paper-size TT on Hopper-v5 (5-transition windows) with random weights and bins fitted on the shared data."""
+    data = load_d4rl_hdf5(dataset_path("hopper-medium-replay-v5"))
+    torch.manual_seed(0)
+    cfg = TTConfig(context_len=5, attention_band=band)
+    model = TrajectoryTransformer(cfg, DataSpec.from_episodes(data, "hopper-medium-replay-v5"))
+    model.prepare(FlatEpisodes(data, discount=cfg.discount, termination_penalty=cfg.termination_penalty))
+    return model
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default=None, help="a trained seqrl TT on Hopper-v5 (default: random weights)")
+    ap.add_argument("--banded-model", default=None,
+                    help="a trained seqrl TT with --attention-band on Hopper-v5 (default: random weights, band 1)")
     ap.add_argument("--steps", type=int, default=2, help="env steps planned both ways per setting")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="beam 32 / horizon 5 only, 1 step")
     ap.add_argument("--json", default=str(RESULTS / "plan_throughput.json"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    if args.model:
-        model = from_pretrained(args.model)
-    else:
-        data = load_d4rl_hdf5(dataset_path("hopper-medium-replay-v5"))
-        torch.manual_seed(0)
-        cfg = TTConfig(context_len=5)
-        model = TrajectoryTransformer(cfg, DataSpec.from_episodes(data, "hopper-medium-replay-v5"))
-        model.prepare(FlatEpisodes(data, discount=cfg.discount, termination_penalty=cfg.termination_penalty))
-    model.eval()
-    paper = model.cfg.plan_context
-    # (beam, horizon, context transitions): the paper's two beam settings, and the one bench/quality.py evaluates
-    # with (1 context transition + 4 imagined fit the 5-transition window: it never slides)
-    settings = [(32, 5, paper)] if args.quick else [(32, 5, paper), (128, 15, paper), (32, 4, 1)]
+    models = {"window": from_pretrained(args.model) if args.model else random_model(0),
+              "banded": from_pretrained(args.banded_model) if args.banded_model else random_model(1)}
+    if models["window"].band is not None or models["banded"].band is None:
+        raise SystemExit("plan_throughput.py: --model takes a TT without --attention-band, --banded-model one with it")
     steps = 1 if args.quick else args.steps
-    rows = []
-    print(f"{'beam':>5} {'horizon':>7} {'context':>7} {'cached ms/step':>15} {'uncached ms/step':>17} "
-          f"{'speedup':>8} same plan window recompute")
-    for beam, horizon, context in settings:
-        cached, uncached, same, share = time_plans(model, beam, horizon, context, steps)
-        rows.append({"beam_width": beam, "horizon": horizon, "plan_context": context, "cached_ms_per_step": cached,
-                     "uncached_ms_per_step": uncached, "speedup": uncached / cached, "same_actions": same,
-                     "cached_window_recompute_share": share})
-        print(f"{beam:>5} {horizon:>7} {context:>7} {cached:>15.0f} {uncached:>17.0f} {uncached / cached:>7.1f}x "
-              f"{str(same):>9} {100 * share:>13.0f}%", flush=True)
-    gap = logit_gap(model)
-    print(f"largest |logit difference| cached vs uncached over 3 sliding-window transitions: {gap:.1e}")
-    write_json(args.json, {"machine": machine(), "max_logit_difference": gap,
-                           "model": args.model or "random weights (paper size, context 5)",
-                           "n_expand": model.cfg.n_expand, "plan_window": model.cfg.plan_window,
-                           "transition_dim": model.transition_dim, "threads": args.threads, "settings": rows,
-                           "peak_rss_mb": peak_rss_mb()})
+    rows, gaps = [], {}
+    print(f"{'form':>6} {'beam':>5} {'horizon':>7} {'context':>7} {'cached ms/step':>15} {'uncached ms/step':>17} "
+          f"{'speedup':>8} same plan whole-window forwards")
+    for form, model in models.items():
+        model.eval()
+        paper = model.cfg.plan_context
+        # (beam, horizon, context transitions): the paper's two beam settings, and the one bench/quality.py
+        # evaluates with (1 context transition + 4 imagined fit the 5-transition window: it never slides)
+        settings = [(32, 5, paper)] if args.quick else [(32, 5, paper), (128, 15, paper), (32, 4, 1)]
+        for beam, horizon, context in settings:
+            cached, uncached, same, share = time_plans(model, beam, horizon, context, steps)
+            rows.append({"form": form, "beam_width": beam, "horizon": horizon, "plan_context": context,
+                         "cached_ms_per_step": cached, "uncached_ms_per_step": uncached, "speedup": uncached / cached,
+                         "same_actions": same, "cached_window_recompute_share": share})
+            print(f"{form:>6} {beam:>5} {horizon:>7} {context:>7} {cached:>15.0f} {uncached:>17.0f} "
+                  f"{uncached / cached:>7.1f}x {str(same):>9} {100 * share:>13.0f}%", flush=True)
+        gaps[form] = logit_gap(model)
+        print(f"{form}: largest |logit difference| cached vs uncached over 3 sliding-window transitions: "
+              f"{gaps[form]:.1e}")
+    write_json(args.json, {"machine": machine(), "max_logit_difference": gaps,
+                           "models": {"window": args.model or "random weights (paper size, context 5)",
+                                      "banded": args.banded_model or "random weights (paper size, context 5, band 1)"},
+                           "n_expand": models["window"].cfg.n_expand, "plan_window": models["window"].cfg.plan_window,
+                           "transition_dim": models["window"].transition_dim, "threads": args.threads,
+                           "settings": rows, "peak_rss_mb": peak_rss_mb()})
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ import torch
 
 from seqrl.data.spec import DataSpec
 from seqrl.data.windows import FlatEpisodes, WindowSampler
+from seqrl.errors import SeqrlError
 from seqrl.hub import from_pretrained, save_pretrained
 from seqrl.models.tt import KVBuffer, TrajectoryTransformer, TTConfig
 from seqrl.policies.tt import TokenWindow, TTPolicy, beam_plan, draw, filter_bins, planner_settings
@@ -15,6 +16,7 @@ from seqrl.policies.tt import TokenWindow, TTPolicy, beam_plan, draw, filter_bin
 SMALL = TTConfig(embed_dim=16, n_layer=2, n_head=2, context_len=4, plan_context=2, plan_window=2, num_bins=10,
                  beam_width=6,
                  horizon=3, n_expand=2, termination_penalty=-10.0)
+BANDED = dataclasses.replace(SMALL, attention_band=1, plan_window=3, context_len=3)  # a token's reach: 2 transitions
 
 
 def make_model(data, cfg=SMALL, seed=0):
@@ -124,8 +126,9 @@ def test_an_envs_plan_does_not_depend_on_the_others(synthetic):
         assert torch.equal(together[e], alone[0])
 
 
-def test_policy_cached_uncached_and_after_save_load(synthetic, tmp_path):
-    model, _ = make_model(synthetic)
+@pytest.mark.parametrize("cfg", [SMALL, BANDED], ids=["window", "banded"])
+def test_policy_cached_uncached_and_after_save_load(synthetic, tmp_path, cfg):
+    model, _ = make_model(synthetic, cfg)
     save_pretrained(model, tmp_path / "tt")
     loaded = from_pretrained(str(tmp_path / "tt"))
     assert torch.equal(loaded.bin_edges, model.bin_edges) and loaded.cfg == model.cfg
@@ -140,7 +143,7 @@ def test_policy_cached_uncached_and_after_save_load(synthetic, tmp_path):
     np.testing.assert_array_equal(runs[0], runs[1])
     np.testing.assert_array_equal(runs[0], runs[2])
     # the context holds at most plan_context real transitions, each ending in the placeholder value bin
-    assert len(p.context[0]) == SMALL.plan_context and int(p.context[0][-1][-1]) == SMALL.num_bins - 1
+    assert len(p.context[0]) == cfg.plan_context and int(p.context[0][-1][-1]) == SMALL.num_bins - 1
 
 
 def test_cached_decode_matches_the_transformers_forward(synthetic):
@@ -166,6 +169,52 @@ def test_cached_decode_matches_the_transformers_forward(synthetic):
         ref = model.logits(tokens, 0, (keys[None] - starts[:, None]).clamp(min=0),
                            model.attention_mask(keys, keys, valid))[:, -1]
         torch.testing.assert_close(inc, ref, atol=1e-5, rtol=1e-5)
+
+
+def test_banded_mask_by_hand(synthetic):
+    """Band 1 transition (D = 7 tokens): a query sees itself and the 6 tokens before it, never a value token."""
+    model, _ = make_model(synthetic, BANDED)
+    index = torch.arange(20)
+    allowed = model.attention_mask(index, index, torch.ones(1, 20, dtype=torch.bool))[0, 0]
+    assert torch.nonzero(allowed[15]).flatten().tolist() == [9, 10, 11, 12, 14, 15]  # 13 is a value token (13 % 7)
+    assert torch.nonzero(allowed[13]).flatten().tolist() == [7, 8, 9, 10, 11, 12]  # a value query: not itself
+    assert torch.nonzero(allowed[2]).flatten().tolist() == [0, 1, 2]
+
+
+def test_banded_stream_computes_the_forward_over_the_whole_history(synthetic):
+    """prefill() then one token at a time through the sliding cache gives at every position the logits of the
+    banded forward over the whole sequence (6 transitions, twice the training window), each row left-padded
+    differently; and a banded token's logits do not depend on where its window starts."""
+    model, _ = make_model(synthetic, BANDED)
+    d = model.transition_dim
+    prefix, first = prefix_of(model, [2, 0, 1], seed=5)
+    tokens = torch.cat([prefix, torch.randint(0, SMALL.num_bins, (3, 4 * d))], 1)
+    index = torch.arange(tokens.shape[1])
+    valid = index[None] >= first[:, None]
+    full = model.logits(tokens, 0, model.positions(index, first), model.attention_mask(index, index, valid))
+    logits, cache = model.prefill(prefix, first)
+    torch.testing.assert_close(logits, full[:, prefix.shape[1] - 1], atol=1e-5, rtol=1e-5)
+    for p in range(prefix.shape[1], tokens.shape[1]):
+        torch.testing.assert_close(model.stream_logits(tokens[:, p], p % d, cache), full[:, p], atol=1e-5,
+                                   rtol=1e-5, msg=f"position {p}")
+    late = 4 * d  # a window starting 2 transitions later still holds the reach of the position after it
+    cropped = model.logits(tokens[:, late:], late, model.positions(index[late:], first.clamp(min=late)),
+                           model.attention_mask(index[late:], index[late:], valid[:, late:]))
+    torch.testing.assert_close(cropped[:, 2 * d:], full[:, late + 2 * d:], atol=1e-5, rtol=1e-5)
+
+
+def test_banded_streamed_and_uncached_plans_are_equal(synthetic):
+    model, _ = make_model(synthetic, BANDED)
+    settings = planner_settings(model, horizon=4, beam_width=5)  # the 3-transition window slides within a plan
+    prefix, first = prefix_of(model, [2, 0, 1])
+    plans = [beam_plan(model, prefix, first, settings, [np.random.default_rng([7, e]) for e in range(3)],
+                       use_cache=c) for c in (True, False)]
+    assert torch.equal(plans[0], plans[1])
+
+
+def test_banded_config_needs_a_window_that_holds_the_reach():
+    with pytest.raises(SeqrlError, match="--plan-window >= n_layer \\* band \\+ 1 = 3; got 2"):
+        dataclasses.replace(BANDED, plan_window=2)
 
 
 def test_window_crops_whole_transitions_by_hand(synthetic):
@@ -201,7 +250,9 @@ class StubTT:
         self.spec = DataSpec(obs_shape=[1], act_dim=1, discrete=False, action_low=[-1.0], action_high=[1.0])
         self.transition_dim, self.cfg = 4, TTConfig(num_bins=5, n_layer=1, n_head=1, embed_dim=4)
         self.bin_centres = torch.tensor([[0.0] * 5, [0.0] * 5, [0, 1, 2, 3, 4.0], [0, 0.1, 0.2, 0.3, 0.4]])
+        self.band = None
         self.attention_mask = lambda q, k, valid: TrajectoryTransformer.attention_mask(self, q, k, valid)
+        self.positions = lambda index, first: TrajectoryTransformer.positions(self, index, first)
 
     def logits(self, tokens, start, positions, mask):
         cols = (torch.arange(start, start + tokens.shape[1]) + 1) % 4  # the column each position predicts

@@ -380,13 +380,32 @@ class SlidingCache:
         self.key_bias[torch.as_tensor(rows, device=self.key_bias.device)] = self.unseen
         self.next[rows] = self.clock
 
-    def reorder(self, order: np.ndarray) -> None:
-        """Row i takes what row order[i] held ([B] int64, a permutation)."""
+    def fill(self, keys: list[torch.Tensor], values: list[torch.Tensor], valid: torch.Tensor) -> None:
+        """Start every row's stream after L tokens already computed (e.g. a prompt in one batched forward).
+
+        keys, values: per block [B, heads, >= L, hd], positions 0 .. L - 1 of every row; valid: [B, L] bool, the
+        tokens later ones may attend to. The ring takes the latest of them; the next call writes position L.
+        """
+        n_tok = valid.shape[1]
+        if n_tok % self.n:
+            raise ValueError(f"this cache takes {self.n} tokens per call; {n_tok} tokens do not end a call")
+        kept = torch.arange(max(0, n_tok - self.size), n_tok, device=valid.device)  # positions the ring holds
+        slots = kept % self.size
+        for mine, theirs in ((self.keys, keys), (self.values, values)):
+            for block, filled in zip(mine, theirs):
+                block[:, :, slots] = filled[:, :, kept]
+        self.key_bias[:] = self.unseen
+        self.key_bias[:, slots] = torch.where(valid[:, kept], self.zero, self.unseen)
+        self.clock = n_tok % self.size
+        self.next[:] = self.clock
+
+    def reorder(self, order: np.ndarray | torch.Tensor) -> None:
+        """Row i takes what row order[i] held ([B'] int64: a permutation, or any rows, repeated or dropped)."""
         index = torch.as_tensor(order, device=self.key_bias.device)
         self.keys = [k.index_select(0, index) for k in self.keys]
         self.values = [v.index_select(0, index) for v in self.values]
         self.key_bias = self.key_bias.index_select(0, index)
-        self.next = self.next[order]
+        self.next = self.next[index.cpu().numpy()]
 
 
 def gpt2_stream(

@@ -7,10 +7,16 @@ bins have their own embeddings; the output layer is one linear map per predicted
 of a position are the N bins of the column that comes next. As in the paper's code, value tokens are
 never attended to as keys (the planner fills them with a placeholder in the real context).
 
+With `attention_band` N, a token sees only the N * D latest tokens and no position embedding: what it
+computes does not depend on where its window starts, so the planner streams tokens through a sliding
+key/value cache (`prefill`, `stream_logits`) instead of recomputing the window when it moves.
+
 Planning (beam search) lives beside the model in `seqrl.policies.tt`; this module only runs the GPT.
 """
 
 from __future__ import annotations
+
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -21,7 +27,7 @@ from seqrl.data.tokenizers import Discretizer
 from seqrl.data.windows import Batch, FlatEpisodes
 from seqrl.errors import SeqrlError
 from seqrl.models.actions import UnitActions
-from seqrl.models.backbone import gpt2_backbone, gpt2_extend, gpt2_forward, gpt2_init
+from seqrl.models.backbone import SlidingCache, gpt2_backbone, gpt2_extend, gpt2_forward, gpt2_init, gpt2_stream
 from seqrl.models.base import HeadModel, HeadOutput
 from seqrl.models.tt_config import TTConfig
 
@@ -57,6 +63,11 @@ class TrajectoryTransformer(HeadModel):
         return self.spec.obs_dim + self.spec.act_dim + 2
 
     @property
+    def band(self) -> Optional[int]:
+        """Tokens each token sees (attention_band * D), or None: the whole window."""
+        return self.cfg.attention_band * self.transition_dim if self.cfg.attention_band else None
+
+    @property
     def discretizer(self) -> Discretizer:
         return Discretizer(self.bin_edges, self.bin_centres, self.cfg.discretization)
 
@@ -88,16 +99,26 @@ class TrajectoryTransformer(HeadModel):
     # ---------------------------------------------------------------- the GPT
 
     def attention_mask(self, q_index: torch.Tensor, k_index: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
-        """Boolean [R, 1, Lq, Lk] (True = may attend): causal, valid keys only, never a value token.
+        """Boolean [R, 1, Lq, Lk] (True = may attend): causal, within the band, valid keys only, never a value
+        token.
 
         q_index [Lq], k_index [Lk]: sequence positions (column = index % D); key_valid: [R, Lk] bool.
         A query with no key left (left padding) attends to itself only, so attention stays finite.
         """
         d = self.transition_dim
         allowed = (k_index[None, :] <= q_index[:, None]) & (k_index % d != d - 1)[None, :]  # [Lq, Lk]
+        if self.band is not None:
+            allowed &= k_index[None, :] > q_index[:, None] - self.band
         allowed = allowed[None] & key_valid[:, None, :]  # [R, Lq, Lk]
         alone = ~allowed.any(-1, keepdim=True) & (k_index[None, None, :] == q_index[None, :, None])
         return (allowed | alone)[:, None]
+
+    def positions(self, index: torch.Tensor, first: torch.Tensor) -> torch.Tensor:
+        """[R, L] int64 position-embedding index of positions index [L] in rows whose first real token is at
+        first [R]: the distance from it (0 on the left padding), or 0 everywhere for a banded model."""
+        if self.band is not None:
+            return torch.zeros(len(first), len(index), dtype=torch.int64, device=index.device)
+        return (index[None] - first[:, None]).clamp(min=0)
 
     def logits(
         self,
@@ -130,6 +151,40 @@ class TrajectoryTransformer(HeadModel):
         kv.length += tokens.shape[1]
         return self._project(out, cols)
 
+    def prefill(self, tokens: torch.Tensor, first: torch.Tensor) -> tuple[torch.Tensor, SlidingCache]:
+        """Start streaming R sequences through a banded model: one forward over their tokens so far.
+
+        tokens: [R, T] bins at positions 0 .. T - 1 (left-padded); first: [R] position of each row's first real
+        token (a multiple of D). Returns the next position's logits [R, N] and the cache of the band's latest
+        tokens, for stream_logits().
+        """
+        if self.band is None:
+            raise SeqrlError("streaming needs a TT trained with --attention-band")
+        d, (r, t) = self.transition_dim, tokens.shape
+        index = torch.arange(t, device=tokens.device)
+        valid = index[None] >= first[:, None]  # [R, T]
+        kv = KVBuffer(self, r, t, tokens.device)
+        logits = self.cached_logits(tokens, 0, self.positions(index, first), self.attention_mask(index, index, valid),
+                                    kv)
+        cache = SlidingCache(self.gpt, r, self.band, 1)
+        cache.fill(kv.keys, kv.values, valid & (index % d != d - 1))
+        return logits[:, -1], cache
+
+    def stream_logits(
+        self,
+        token: torch.Tensor,  # [R] bins of the next position in every row (after those in the cache)
+        column: int,  # that position's column
+        cache: SlidingCache,  # from prefill(); the token's keys and values are written into it
+    ) -> torch.Tensor:
+        """Logits over the bins of the column after `column`, through the sliding cache.  -> [R, N]
+
+        Computes what logits() computes for the last position of a window that holds the token's reach; a
+        value token is stored as never attended to."""
+        x = self._embed(token, torch.tensor(column, device=token.device)) + self.gpt.wpe.weight[0]  # [R, H]
+        valid = torch.full((len(token), 1), column != self.transition_dim - 1, device=token.device)
+        hidden = gpt2_stream(x[:, None], valid, cache)  # [R, H]
+        return hidden @ self.head[(column + 1) % self.transition_dim].to(hidden.dtype)
+
     def _embed(self, tokens: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         return self.embed_token(tokens + cols * self.cfg.num_bins)  # [R, L, H]
 
@@ -148,8 +203,7 @@ class TrajectoryTransformer(HeadModel):
         valid = batch.attention_mask.bool().repeat_interleave(d, dim=1)  # [B, K*D]
         inp, target = tokens[:, :-1], tokens[:, 1:]
         index = torch.arange(inp.shape[1], device=inp.device)
-        first = (~valid).sum(1, keepdim=True)  # [B, 1] left padding (whole transitions)
-        positions = (index[None] - first).clamp(min=0)
+        positions = self.positions(index, (~valid).sum(1))  # left padding is whole transitions
         logits = self.logits(inp, 0, positions, self.attention_mask(index, index, valid[:, :-1]))
         ce = F.cross_entropy(logits.float().reshape(-1, self.cfg.num_bins), target.reshape(-1), reduction="none")
         m = (valid[:, 1:] & valid[:, :-1]).reshape(-1).float()

@@ -72,6 +72,13 @@ class TTConfig(PlannerConfig):
     """Cross-entropy weight of reward tokens."""
     value_weight: float = 1.0
     """Cross-entropy weight of value tokens."""
+    attention_band: int = 0
+    """0: every token sees the whole window, with window-relative position embeddings (the paper). N > 0: every
+    token sees only the N * D latest tokens, itself included (at the first layer, each column of the N previous
+    transitions once), with no position embedding, so a token computes the same wherever the window starts. The
+    planner then streams each beam through a key/value cache of those tokens, computing every token once
+    however far the plan slides. Needs --plan-window >= n_layer * N + 1 (so the uncached planner's window holds a
+    token's whole reach, and both planners compute the same) and --context-len >= --plan-window."""
     recompute_mlp: bool = True
     """Training: recompute each block's MLP activations in the backward pass instead of keeping them (about
     40%% less activation memory for one more [H, 4H] product per block; the same values and gradients)."""
@@ -84,6 +91,10 @@ class TTConfig(PlannerConfig):
                 raise SeqrlError(f"--{name.replace('_', '-')} must be >= 1; got {getattr(self, name)}")
         if self.plan_window > self.context_len:
             raise SeqrlError(f"--plan-window ({self.plan_window}) cannot exceed --context-len ({self.context_len})")
+        reach = self.n_layer * self.attention_band + 1  # transitions
+        if self.attention_band < 0 or (self.attention_band and self.plan_window < reach):
+            raise SeqrlError(f"--attention-band {self.attention_band} needs 0 <= band and --plan-window >= n_layer * "
+                             f"band + 1 = {reach}; got {self.plan_window}")
         if self.discretization not in ("quantile", "uniform"):
             raise SeqrlError(f"--discretization must be quantile or uniform; got {self.discretization!r}")
         if not 0 <= self.attn_dropout < 1:

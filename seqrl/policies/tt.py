@@ -11,6 +11,9 @@ plan_window * D - 1 tokens, cropped by whole transitions as the sequence grows (
 `TokenWindow` runs it with a key/value cache: it feeds only the new token while the window start stays
 put and recomputes the window in one batched pass when it moves, so the cached path computes exactly
 what the uncached one (`use_cache=False`: the full forward over the whole window every token) computes.
+For a model trained with an attention band, `TokenStream` computes each token once, through a sliding
+key/value cache, however far the plan slides: the same as the uncached window, whose crop always holds
+a banded token's reach (TTConfig checks it).
 """
 
 from __future__ import annotations
@@ -57,7 +60,7 @@ class TokenWindow:
             self.lo, self.starts = int(starts.min()), starts
             keys = torch.arange(self.lo, t, device=self.tokens.device)
             mask = self.model.attention_mask(keys, keys, keys[None] >= starts[:, None])
-            positions = (keys[None] - starts[:, None]).clamp(min=0)
+            positions = self.model.positions(keys, starts)
             if not self.use_cache:
                 return self.model.logits(self.tokens[:, self.lo:], self.lo, positions, mask)[:, -1].float()
             self.kv = KVBuffer(self.model, len(self.tokens), self.max_block, self.tokens.device)
@@ -66,7 +69,7 @@ class TokenWindow:
             q0 = self.lo + self.kv.length
             keys = torch.arange(self.lo, t, device=self.tokens.device)
             mask = self.model.attention_mask(keys[q0 - self.lo:], keys, keys[None] >= starts[:, None])
-            positions = keys[None, q0 - self.lo:] - starts[:, None]
+            positions = self.model.positions(keys[q0 - self.lo:], starts)
         logits = self.model.cached_logits(self.tokens[:, q0:], q0, positions, mask, self.kv)
         return logits[:, -1].float()
 
@@ -81,6 +84,34 @@ class TokenWindow:
             self.starts = self.starts[rows]
         if self.kv is not None:
             self.kv.select(rows)
+
+
+class TokenStream:
+    """TokenWindow's interface for a banded model: R token sequences streamed one token per model call through
+    a sliding cache of the band's latest keys and values; the tokens so far are computed in one forward."""
+
+    def __init__(self, model: TrajectoryTransformer, tokens: torch.Tensor, first: torch.Tensor):
+        self.model = model
+        self.tokens = tokens  # [R, T] left-padded; position i has column i % D
+        self.logits, self.cache = model.prefill(tokens, first)  # [R, N] after the last token fed
+        self.fed = tokens.shape[1]  # positions fed to the model
+
+    def next_logits(self) -> torch.Tensor:
+        """Logits over the bins of the next position's column.  -> [R, N]"""
+        while self.fed < self.tokens.shape[1]:
+            self.logits = self.model.stream_logits(self.tokens[:, self.fed], self.fed % self.model.transition_dim,
+                                                   self.cache)
+            self.fed += 1
+        return self.logits.float()
+
+    def append(self, token: torch.Tensor) -> None:
+        """token: [R] bins of the next position."""
+        self.tokens = torch.cat([self.tokens, token[:, None]], dim=1)
+
+    def select(self, rows: torch.Tensor) -> None:
+        """Keep (and repeat) rows: rows [R'] indices into the current rows."""
+        self.tokens, self.logits = self.tokens[rows], self.logits[rows]
+        self.cache.reorder(rows)
 
 
 def filter_bins(logits: torch.Tensor, k: int = 0, cdf: float = 0.0) -> torch.Tensor:
@@ -118,7 +149,10 @@ def beam_plan(model: TrajectoryTransformer, prefix: torch.Tensor, first: torch.T
     e, w, n, h = len(prefix), settings.beam_width, settings.n_expand, settings.horizon
     device = prefix.device
     centres = model.bin_centres.float()
-    win = TokenWindow(model, prefix, first, settings.plan_window * d - 1, use_cache)
+    if use_cache and model.band is not None:
+        win: TokenWindow | TokenStream = TokenStream(model, prefix, first)
+    else:
+        win = TokenWindow(model, prefix, first, settings.plan_window * d - 1, use_cache)
     t0 = prefix.shape[1]
     logits = win.next_logits()  # [E, N], computed once per env, then copied into its beams
     rows = torch.arange(e, device=device).repeat_interleave(w)
