@@ -47,11 +47,16 @@ HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps
     # TT at a CPU budget: the paper's model, sequences of 5 transitions (the planner's window), batch 64,
     # no attention dropout (lets CPU attention run fused)
     "tt": ["--algo", "tt", "--batch-size", "64", "--context-len", "5", "--attn-dropout", "0", "--warmup-steps", "300"],
+    # the same with each token seeing one transition's worth of tokens (D) and no position embedding: the planner
+    # streams it through a sliding key/value cache
+    "tt-band": ["--algo", "tt", "--batch-size", "64", "--context-len", "5", "--attn-dropout", "0", "--warmup-steps",
+                "300", "--attention-band", "1"],
 }
 TARGETS = {"rvs-r-best": None}  # head -> its own evaluation target (None: seqrl's default, the data's best return)
 EVAL = {  # head -> extra seqrl eval options
     # a plan of 4 imagined steps after 1 real transition fits the 5-transition window: it never slides
     "tt": ["--beam-width", "32", "--horizon", "4", "--plan-context", "1"],
+    "tt-band": ["--beam-width", "32", "--horizon", "4", "--plan-context", "1"],
 }
 
 
@@ -98,7 +103,7 @@ def run_one(dataset: str, head: str, seed: int, steps: int, episodes: int, targe
     # "best checkpoint" column; TT's beam search makes them too slow at this budget
     target = TARGETS.get(head, target)
     targeted = [] if target is None else ["--target", str(target)]
-    periodic = [] if head == "tt" else ["--eval-every", every, "--eval-episodes", str(episodes),
+    periodic = [] if head.startswith("tt") else ["--eval-every", every, "--eval-episodes", str(episodes),
                                         *(["--eval-target", str(target)] if target is not None else [])]
     train_cpu = None
     if not (out / "checkpoints" / f"step-{steps}").is_dir():
@@ -142,7 +147,7 @@ def main() -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     cells = [(d, h, s) for d in args.datasets for h in args.heads for s in args.seeds]
-    steps = {**{h: args.steps_dt for h in HEADS if h.startswith("dt")}, "tt": args.steps_tt}
+    steps = {**{h: args.steps_dt for h in HEADS if h.startswith("dt")}, "tt": args.steps_tt, "tt-band": args.steps_tt}
     command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])
     written = Lock()
 

@@ -50,6 +50,7 @@ HEAD_LABELS = {
     "rvs-r-best": "seqrl RvS-R at seqrl's default target, the best return in the training data",
     "bc10": "seqrl 10%BC",
     "dt-band": "seqrl DT, `--attention-band 20 --context-len 60 --batch-size 22` (evaluated by KV stream)",
+    "tt-band": "seqrl TT, `--attention-band 1` (planned by KV stream; beam 32, horizon 4, 1 context transition)",
 }
 
 
