@@ -35,6 +35,8 @@ CASES = {
                              return_scale=10.0), {}),
     "tt": ("tt", dict(embed_dim=16, n_layer=1, n_head=2, context_len=3, num_bins=6, beam_width=3, horizon=2,
                       plan_context=1, plan_window=3, attn_dropout=0.1), {}),
+    "tt-banded": ("tt", dict(embed_dim=16, n_layer=1, n_head=2, context_len=3, num_bins=6, beam_width=3, horizon=3,
+                             plan_context=1, plan_window=2, attention_band=1), {}),
     "rvs-r": ("rvs-r", dict(hidden_dim=32, n_layers=2), {}),
     "rvs-g": ("rvs-g", dict(hidden_dim=32, n_layers=2, goal_dims=[0, 1]), {}),
     "bc": ("bc", dict(hidden_dim=32, n_layers=2), {"top_percent": 50.0}),
