@@ -27,8 +27,11 @@ def dataset_path(name: str) -> Path:
 
 
 def machine() -> dict[str, Any]:
+    """Where a bench ran: date, CPU, cores, torch, threads, and the 15-minute load average when it wrote its
+    results (runnable processes, the bench's own included: above 1 per core, runs shared the cores)."""
     return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads()}
+            "cores": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+            "load_15min": round(os.getloadavg()[2], 1)}
 
 
 def peak_rss_mb() -> float:

@@ -26,7 +26,8 @@ PIXEL_SWEEPS = {  # bench/results/<name>/sweep.json -> the command that made it 
                                 "--episodes 4 --seed 2000 --max-episode-steps 5000",
 }
 SUMMARY_HEADS = {"bc": "BC", "bc10": "10%BC", "rvs-r": "RvS-R", "rvs-r-best": "RvS-R, data's best target",
-                 "dt": "DT", "dt-ema": "DT, --ema 0.999", "tt": "TT", "hf-dt": "peer: HF DT"}
+                 "dt": "DT", "dt-ema": "DT, --ema 0.999", "tt": "TT", "tt-band": "TT, --attention-band 1",
+                 "hf-dt": "peer: HF DT"}
 
 
 def load(name: str):
@@ -35,7 +36,8 @@ def load(name: str):
 
 
 def fmt_machine(m: dict) -> str:
-    return f"{m['date']}, {m['cores']}-core {m['cpu']}, torch {m['torch']}"
+    load = f", load average {m['load_15min']:g}" if "load_15min" in m else ""
+    return f"{m['date']}, {m['cores']}-core {m['cpu']}, torch {m['torch']}{load}"
 
 
 HEAD_LABELS = {
@@ -106,34 +108,33 @@ def relative(path: str) -> str:
 
 
 def plan_section(plan: dict) -> list[str]:
-    out = [f"`python bench/plan_throughput.py --model MODEL` ({fmt_machine(plan['machine'])}, {plan['threads']} "
-           f"thread, TT `{relative(plan['model'])}`, n_expand {plan['n_expand']}, "
-           f"window {plan['plan_window']} transitions, "
-           "Hopper-v5, one env, planning the same states both ways):", "",
-           "| beam | horizon | context transitions | cached ms / env step | uncached ms / env step | speedup | "
-           "same actions | cached time in window recomputes |", "|---|---|---|---|---|---|---|---|"]
+    models = plan["models"]
+    out = [f"`python bench/plan_throughput.py` ({fmt_machine(plan['machine'])}, {plan['threads']} thread, "
+           f"n_expand {plan['n_expand']}, window {plan['plan_window']} transitions, Hopper-v5, one env, planning "
+           f"the same states both ways; the paper's TT: `{relative(models['window'])}`, the banded one: "
+           f"`{relative(models['banded'])}`):", "",
+           "| TT | beam | horizon | context transitions | cached ms / env step | uncached ms / env step | speedup | "
+           "same actions | cached time in whole-window forwards |", "|---|---|---|---|---|---|---|---|---|"]
+    forms = {"window": "paper (window cache)", "banded": "`--attention-band 1` (stream)"}
     for r in plan["settings"]:
-        share = r.get("cached_window_recompute_share")
-        out.append(f"| {r['beam_width']} | {r['horizon']} | {r['plan_context']} | {r['cached_ms_per_step']:.0f} | "
-                   f"{r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x | {r['same_actions']} | "
-                   f"{'-' if share is None else f'{100 * share:.0f}%'} |")
-    if "transition_dim" in plan:
-        w, d = plan["plan_window"], plan["transition_dim"]
-        out += ["", f"Where the plan outgrows the window ({w} transitions of {d} tokens), the paper's crop moves it "
-                "by a whole transition once per imagined transition, and then every token's position and visible "
-                "set change: any exact cache recomputes the window there, for every beam. Per transition the "
-                f"uncached path runs {d} window forwards and the cached one at least one, so the gain is about "
-                f"{d}x at most, even if its one-token steps were free. "
-                "Those steps are not free: at one query per beam they "
-                "read every cached key and value of every block, and run the small per-token GEMMs, the rest of "
-                "the cached time in the table. Where the window never moves (the last row, the setting "
-                "`bench/quality.py` plans with), they are nearly the whole cost: only the prefix is a window forward."]
-    if "peak_rss_mb" in plan:
-        out += ["", f"Peak RSS {plan['peak_rss_mb']:.0f} MB."]
-    if "max_logit_difference" in plan:
-        out += ["", f"Largest logit difference between the two paths over three transitions of a sliding window: "
-                f"{plan['max_logit_difference']:.1e} (float rounding; the same actions are not guaranteed where a "
-                "beam search of thousands of draws meets a near-tie)."]
+        out.append(f"| {forms[r['form']]} | {r['beam_width']} | {r['horizon']} | {r['plan_context']} | "
+                   f"{r['cached_ms_per_step']:.0f} | {r['uncached_ms_per_step']:.0f} | {r['speedup']:.1f}x | "
+                   f"{r['same_actions']} | {100 * r['cached_window_recompute_share']:.0f}% |")
+    w, d = plan["plan_window"], plan["transition_dim"]
+    out += ["", f"Where the plan outgrows the window ({w} transitions of {d} tokens), the paper's crop moves it "
+            "by a whole transition once per imagined transition, and then every token's position and visible "
+            "set change: an exact cache of the paper's TT recomputes the window there, for every beam, so its gain "
+            f"is about {d}x at most (the uncached path runs {d} window forwards per transition, the cached one at "
+            "least one). A TT trained with `--attention-band 1` sees only the latest transition's worth of tokens at "
+            "each layer and has no position embedding, so a token computes the same wherever the window starts: "
+            "the planner streams it, one token per call through a sliding cache, and only the real context is a "
+            "whole-window forward. What remains of its time is the one-token steps' small GEMMs and per-call "
+            "overhead.",
+            "", f"Peak RSS {plan['peak_rss_mb']:.0f} MB.", "",
+            "Largest logit difference between the two paths over three transitions of a sliding window: " +
+            ", ".join(f"{forms[f]} {g:.1e}" for f, g in plan["max_logit_difference"].items()) +
+            " (float rounding; the same actions are not guaranteed where a beam search of thousands of draws meets "
+            "a near-tie)."]
     return out + [""]
 
 
@@ -310,13 +311,15 @@ def kill_section(k: dict) -> list[str]:
 
 
 def summary_table(q: dict) -> list[str]:
-    """One row per dataset, one column per head: the (steps) cell with the most seeds, then the most steps."""
+    """One row per dataset, one column per head with a run: the (steps) cell with the most seeds, then the most
+    steps."""
     rows = q["rows"]
     datasets = sorted({r["dataset"] for r in rows})
-    out = ["| dataset | " + " | ".join(SUMMARY_HEADS.values()) + " |", "|---|" + "---|" * len(SUMMARY_HEADS)]
+    heads = [h for h in SUMMARY_HEADS if any(r["head"] == h for r in rows)]  # those with a run
+    out = ["| dataset | " + " | ".join(SUMMARY_HEADS[h] for h in heads) + " |", "|---|" + "---|" * len(heads)]
     for d in datasets:
         cells = []
-        for head in SUMMARY_HEADS:
+        for head in heads:
             by_steps: dict[int, list[float]] = {}
             for r in rows:
                 if r["dataset"] == d and r["head"] == head:
