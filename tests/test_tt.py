@@ -213,7 +213,7 @@ def test_banded_streamed_and_uncached_plans_are_equal(synthetic):
 
 
 def test_banded_config_needs_a_window_that_holds_the_reach():
-    with pytest.raises(SeqrlError, match="--plan-window >= n_layer \\* band \\+ 1 = 3; got 2"):
+    with pytest.raises(SeqrlError, match="--context-len\\) >= n_layer \\* band \\+ 1 = 3; got 2"):
         dataclasses.replace(BANDED, plan_window=2)
 
 

@@ -93,8 +93,8 @@ class TTConfig(PlannerConfig):
             raise SeqrlError(f"--plan-window ({self.plan_window}) cannot exceed --context-len ({self.context_len})")
         reach = self.n_layer * self.attention_band + 1  # transitions
         if self.attention_band < 0 or (self.attention_band and self.plan_window < reach):
-            raise SeqrlError(f"--attention-band {self.attention_band} needs 0 <= band and --plan-window >= n_layer * "
-                             f"band + 1 = {reach}; got {self.plan_window}")
+            raise SeqrlError(f"--attention-band {self.attention_band} needs 0 <= band and --plan-window (so also "
+                             f"--context-len) >= n_layer * band + 1 = {reach}; got {self.plan_window}")
         if self.discretization not in ("quantile", "uniform"):
             raise SeqrlError(f"--discretization must be quantile or uniform; got {self.discretization!r}")
         if not 0 <= self.attn_dropout < 1:
