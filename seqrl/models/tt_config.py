@@ -74,11 +74,11 @@ class TTConfig(PlannerConfig):
     """Cross-entropy weight of value tokens."""
     attention_band: int = 0
     """0: every token sees the whole window, with window-relative position embeddings (the paper). N > 0: every
-    token sees only the N * D latest tokens, itself included (at the first layer, each column of the N previous
-    transitions once), with no position embedding, so a token computes the same wherever the window starts. The
-    planner then streams each beam through a key/value cache of those tokens, computing every token once
-    however far the plan slides. Needs --plan-window >= n_layer * N + 1 (so the uncached planner's window holds a
-    token's whole reach, and both planners compute the same) and --context-len >= --plan-window."""
+    token sees only the N * D latest tokens, itself included (N tokens of each column, the latest at most one
+    transition back), with no position embedding, so a token computes the same wherever the window starts.
+    The planner then streams each beam through a key/value cache of those tokens, computing every token once
+    however far the plan slides. Needs --plan-window >= n_layer * N + 1 (so the uncached planner's window holds
+    a token's whole reach, and both planners compute the same) and --context-len >= --plan-window."""
     recompute_mlp: bool = True
     """Training: recompute each block's MLP activations in the backward pass instead of keeping them (about
     40%% less activation memory for one more [H, 4H] product per block; the same values and gradients)."""
