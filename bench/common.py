@@ -26,12 +26,12 @@ def dataset_path(name: str) -> Path:
     return path
 
 
-def machine() -> dict[str, Any]:
-    """Where a bench ran: date, CPU, cores, torch, threads, and the 15-minute load average when it wrote its
-    results (runnable processes, the bench's own included: above 1 per core, runs shared the cores)."""
-    return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-            "load_15min": round(os.getloadavg()[2], 1)}
+def machine(load: bool = True) -> dict[str, Any]:
+    """Where a bench ran: date, CPU, cores, torch, threads and, with `load`, the 15-minute load average when it
+    wrote its results (runnable processes, the bench's own included: above 1 per core, runs shared the cores)."""
+    where = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
+             "cores": os.cpu_count(), "torch": torch.__version__, "threads": torch.get_num_threads()}
+    return {**where, "load_15min": round(os.getloadavg()[2], 1)} if load else where
 
 
 def peak_rss_mb() -> float:
@@ -133,7 +133,9 @@ def merge_rows(path: str | Path, rows: list[dict[str, Any]]) -> None:
     key = lambda r: (r["dataset"], r["head"], r["seed"], r["steps"])  # noqa: E731
     merged = {key(r): r for r in old}
     merged.update({key(r): r for r in rows})
-    write_atomic(path, json.dumps({"machine": machine(), "rows": sorted(merged.values(), key=key)}, indent=2))
+    # rows from runs at other times: the load average of the moment of merging says nothing about them
+    write_atomic(path, json.dumps({"machine": machine(load=False), "rows": sorted(merged.values(), key=key)},
+                                  indent=2))
 
 
 def train_minutes(cell: list[dict[str, Any]]) -> str:
