@@ -27,12 +27,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common import RESULTS, dataset_path, machine, peak_rss_mb, write_json  # noqa: E402
 
+from seqrl.data.episodes import Episodes  # noqa: E402
 from seqrl.data.importers import load_d4rl_hdf5  # noqa: E402
 from seqrl.data.spec import DataSpec  # noqa: E402
 from seqrl.data.windows import FlatEpisodes  # noqa: E402
 from seqrl.hub import from_pretrained  # noqa: E402
 from seqrl.models.tt import TrajectoryTransformer, TTConfig  # noqa: E402
-from seqrl.policies.tt import TokenStream, TokenWindow, TTPolicy  # noqa: E402
+from seqrl.policies.tt import TTPolicy, token_window  # noqa: E402
 
 
 def time_plans(model: TrajectoryTransformer, beam: int, horizon: int, context: int,
@@ -97,9 +98,7 @@ def logit_gap(model: TrajectoryTransformer, rows: int = 64, transitions: int = 3
     g = torch.Generator().manual_seed(0)
     prefix = torch.randint(0, n, (rows, model.cfg.plan_window * d + model.spec.obs_dim), generator=g)
     first = torch.zeros(rows, dtype=torch.long)
-    fast, slow = (TokenWindow(model, prefix, first, model.cfg.plan_window * d - 1, c) for c in (True, False))
-    if model.band is not None:
-        fast = TokenStream(model, prefix, first)
+    fast, slow = (token_window(model, prefix, first, model.cfg.plan_window, c) for c in (True, False))
     gap = 0.0
     with torch.no_grad():
         for _ in range(transitions * d):
@@ -111,9 +110,8 @@ def logit_gap(model: TrajectoryTransformer, rows: int = 64, transitions: int = 3
     return gap
 
 
-def random_model(band: int) -> TrajectoryTransformer:
-    """A paper-size TT on Hopper-v5 (5-transition windows) with random weights and bins fitted on the shared data."""
-    data = load_d4rl_hdf5(dataset_path("hopper-medium-replay-v5"))
+def random_model(data: Episodes, band: int) -> TrajectoryTransformer:
+    """A paper-size TT on Hopper-v5 (5-transition windows) with random weights and bins fitted on `data`."""
     torch.manual_seed(0)
     cfg = TTConfig(context_len=5, attention_band=band)
     model = TrajectoryTransformer(cfg, DataSpec.from_episodes(data, "hopper-medium-replay-v5"))
@@ -132,8 +130,9 @@ def main() -> None:
     ap.add_argument("--json", default=str(RESULTS / "plan_throughput.json"))
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    models = {"window": from_pretrained(args.model) if args.model else random_model(0),
-              "banded": from_pretrained(args.banded_model) if args.banded_model else random_model(1)}
+    data = None if args.model and args.banded_model else load_d4rl_hdf5(dataset_path("hopper-medium-replay-v5"))
+    models = {"window": from_pretrained(args.model) if args.model else random_model(data, 0),
+              "banded": from_pretrained(args.banded_model) if args.banded_model else random_model(data, 1)}
     if models["window"].band is not None or models["banded"].band is None:
         raise SystemExit("plan_throughput.py: --model takes a TT without --attention-band, --banded-model one with it")
     steps = 1 if args.quick else args.steps

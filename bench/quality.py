@@ -27,6 +27,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import RESULTS, ROOT, dataset_path, merge_rows, train_minutes  # noqa: E402
 
+# TT at a CPU budget: the paper's model, sequences of 5 transitions (the planner's window), batch 64, no attention
+# dropout (lets CPU attention run fused)
+TT_CPU = ["--algo", "tt", "--batch-size", "64", "--context-len", "5", "--attn-dropout", "0", "--warmup-steps", "300"]
 HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps)
     "dt": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "start"],  # DT's default windows
     "dt-end": ["--algo", "dt", "--warmup-steps", "1000", "--window-anchor", "end"],
@@ -44,19 +47,15 @@ HEADS = {  # head -> seqrl train options (besides --dataset/--out/--seed/--steps
     "rvs-r-best": ["--algo", "rvs-r"],
     "bc": ["--algo", "bc"],
     "bc10": ["--algo", "bc", "--top-percent", "10"],
-    # TT at a CPU budget: the paper's model, sequences of 5 transitions (the planner's window), batch 64,
-    # no attention dropout (lets CPU attention run fused)
-    "tt": ["--algo", "tt", "--batch-size", "64", "--context-len", "5", "--attn-dropout", "0", "--warmup-steps", "300"],
+    "tt": TT_CPU,
     # the same with each token seeing one transition's worth of tokens (D) and no position embedding: the planner
     # streams it through a sliding key/value cache
-    "tt-band": ["--algo", "tt", "--batch-size", "64", "--context-len", "5", "--attn-dropout", "0", "--warmup-steps",
-                "300", "--attention-band", "1"],
+    "tt-band": [*TT_CPU, "--attention-band", "1"],
 }
 TARGETS = {"rvs-r-best": None}  # head -> its own evaluation target (None: seqrl's default, the data's best return)
 EVAL = {  # head -> extra seqrl eval options
     # a plan of 4 imagined steps after 1 real transition fits the 5-transition window: it never slides
-    "tt": ["--beam-width", "32", "--horizon", "4", "--plan-context", "1"],
-    "tt-band": ["--beam-width", "32", "--horizon", "4", "--plan-context", "1"],
+    **dict.fromkeys(("tt", "tt-band"), ["--beam-width", "32", "--horizon", "4", "--plan-context", "1"]),
 }
 
 
@@ -147,7 +146,7 @@ def main() -> None:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     cells = [(d, h, s) for d in args.datasets for h in args.heads for s in args.seeds]
-    steps = {**{h: args.steps_dt for h in HEADS if h.startswith("dt")}, "tt": args.steps_tt, "tt-band": args.steps_tt}
+    steps = {h: args.steps_dt if h.startswith("dt") else args.steps_tt for h in HEADS if h.startswith(("dt", "tt"))}
     command = " ".join(["python", "bench/quality.py", *sys.argv[1:]])
     written = Lock()
 

@@ -180,13 +180,14 @@ class TrajectoryTransformer(HeadModel):
 
         Computes what logits() computes for the last position of a window that holds the token's reach; a
         value token is stored as never attended to."""
-        x = self._embed(token, torch.tensor(column, device=token.device)) + self.gpt.wpe.weight[0]  # [R, H]
+        x = self._embed(token, column) + self.gpt.wpe.weight[0]  # [R, H]
         valid = torch.full((len(token), 1), column != self.transition_dim - 1, device=token.device)
         hidden = gpt2_stream(x[:, None], valid, cache)  # [R, H]
         return hidden @ self.head[(column + 1) % self.transition_dim].to(hidden.dtype)
 
-    def _embed(self, tokens: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-        return self.embed_token(tokens + cols * self.cfg.num_bins)  # [R, L, H]
+    def _embed(self, tokens: torch.Tensor, cols: torch.Tensor | int) -> torch.Tensor:
+        """tokens [R, L] (or [R]) bins of columns cols [L] (or one column) -> [R, L, H] (or [R, H])."""
+        return self.embed_token(tokens + cols * self.cfg.num_bins)
 
     def _project(self, hidden: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
         """hidden [R, L, H] at positions of columns cols [L] -> logits [R, L, N] of the next columns."""

@@ -114,6 +114,15 @@ class TokenStream:
         self.cache.reorder(rows)
 
 
+def token_window(model: TrajectoryTransformer, prefix: torch.Tensor, first: torch.Tensor, plan_window: int,
+                 use_cache: bool = True) -> TokenWindow | TokenStream:
+    """The planner's token sequences: streamed for a banded model with the cache, else a window of at most
+    plan_window * D - 1 tokens (cached or not). prefix [R, T], first [R] as in TokenWindow."""
+    if use_cache and model.band is not None:
+        return TokenStream(model, prefix, first)
+    return TokenWindow(model, prefix, first, plan_window * model.transition_dim - 1, use_cache)
+
+
 def filter_bins(logits: torch.Tensor, k: int = 0, cdf: float = 0.0) -> torch.Tensor:
     """Probabilities [R, N] after dropping the least likely bins that together hold < `cdf` of the mass
     (the most likely bin always stays) and keeping the top `k` (0: all)."""
@@ -145,14 +154,11 @@ def beam_plan(model: TrajectoryTransformer, prefix: torch.Tensor, first: torch.T
     generator per env (so an env's plan does not depend on the others). Returns the best beam's
     imagined tokens [E, horizon * D - obs_dim] (the last step has no next observation).
     """
-    spec, d = model.spec, model.transition_dim
+    spec = model.spec
     e, w, n, h = len(prefix), settings.beam_width, settings.n_expand, settings.horizon
     device = prefix.device
     centres = model.bin_centres.float()
-    if use_cache and model.band is not None:
-        win: TokenWindow | TokenStream = TokenStream(model, prefix, first)
-    else:
-        win = TokenWindow(model, prefix, first, settings.plan_window * d - 1, use_cache)
+    win = token_window(model, prefix, first, settings.plan_window, use_cache)
     t0 = prefix.shape[1]
     logits = win.next_logits()  # [E, N], computed once per env, then copied into its beams
     rows = torch.arange(e, device=device).repeat_interleave(w)
