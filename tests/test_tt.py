@@ -215,6 +215,8 @@ def test_banded_streamed_and_uncached_plans_are_equal(synthetic):
 def test_banded_config_needs_a_window_that_holds_the_reach():
     with pytest.raises(SeqrlError, match="--context-len\\) >= n_layer \\* band \\+ 1 = 3; got 2"):
         dataclasses.replace(BANDED, plan_window=2)
+    with pytest.raises(SeqrlError, match="--attention-band -1 needs 0 <= band"):
+        dataclasses.replace(BANDED, attention_band=-1)
 
 
 def test_window_crops_whole_transitions_by_hand(synthetic):
